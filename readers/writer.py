@@ -1,0 +1,244 @@
+"""The one MCAP output path: simulator, importers and annotate all write through `LogWriter`.
+
+Writes are atomic: records go to a hidden temp file in the destination's directory, which is
+fsynced and renamed onto the final path only when the writer closes cleanly. On error the temp
+file is removed, so a half-written log never sits at the final path.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, IndexType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+from mcap_ros2._dynamic import serialize_dynamic
+
+from readers.ros2_msgdefs import msgdef
+from workbench.errors import OutputExistsError, WorkbenchError
+
+__all__ = ["Compression", "LogWriter", "atomic_path"]
+
+
+class Compression(enum.Enum):
+    NONE = ""
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+
+    def to_mcap(self) -> CompressionType:
+        return {
+            Compression.NONE: CompressionType.NONE,
+            Compression.LZ4: CompressionType.LZ4,
+            Compression.ZSTD: CompressionType.ZSTD,
+        }[self]
+
+
+class atomic_path:
+    """Context manager yielding a temp path beside `final`; renamed onto `final` on success.
+
+    Refuses to replace an existing `final` unless `overwrite`, and never replaces any of
+    `protect` (the inputs).
+    """
+
+    def __init__(self, final: str | os.PathLike, *, overwrite: bool = False, protect=()) -> None:
+        self.final = Path(final)
+        for p in protect:
+            if Path(p).exists() and self.final.exists() and os.path.samefile(p, self.final):
+                raise OutputExistsError(f"refusing to write over the input {self.final}")
+            if Path(p).resolve() == self.final.resolve():
+                raise OutputExistsError(f"refusing to write over the input {self.final}")
+        if self.final.exists() and not overwrite:
+            raise OutputExistsError(f"{self.final} exists; pass --force to replace it")
+        parent = self.final.parent if str(self.final.parent) else Path(".")
+        if not parent.is_dir():
+            raise WorkbenchError(f"output directory {parent} does not exist")
+        if not os.access(parent, os.W_OK):
+            raise WorkbenchError(f"output directory {parent} is not writable")
+        self.tmp: Path | None = None
+
+    def __enter__(self) -> Path:
+        fd, name = tempfile.mkstemp(
+            prefix=f".{self.final.name}.", suffix=".tmp", dir=self.final.parent or "."
+        )
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(name, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual mode
+        self.tmp = Path(name)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        assert self.tmp is not None
+        if exc_type is None:
+            with open(self.tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(self.tmp, self.final)
+        else:
+            self.tmp.unlink(missing_ok=True)
+
+
+class LogWriter:
+    """An MCAP writer with schema helpers for ROS 2 (cdr), protobuf and JSON channels.
+
+    Use as a context manager; the file appears at `path` only when the block exits cleanly.
+    `flush_chunk()` ends the current chunk, so callers can keep large messages out of the
+    chunks that hold small ones.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        compression: Compression = Compression.ZSTD,
+        chunk_size: int = 4 * 1024 * 1024,
+        profile: str = "ros2",
+        overwrite: bool = False,
+        protect: tuple = (),
+        library: str = "",
+    ) -> None:
+        from workbench import __version__
+
+        self._atomic = atomic_path(path, overwrite=overwrite, protect=protect)
+        self.path = Path(path)
+        self._compression = compression
+        self._chunk_size = chunk_size
+        self._profile = profile
+        self._library = library or f"motion-workbench {__version__}"
+        self._writer: Writer | None = None
+        self._stream = None
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._channels: dict[str, int] = {}
+        self._channel_schema: dict[str, tuple[str, str]] = {}
+        self._encoders: dict[int, Any] = {}
+        self._sequence: dict[int, int] = {}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def __enter__(self) -> "LogWriter":
+        tmp = self._atomic.__enter__()
+        self._stream = open(tmp, "wb")
+        self._writer = Writer(
+            self._stream,
+            chunk_size=self._chunk_size,
+            compression=self._compression.to_mcap(),
+            index_types=IndexType.ALL,
+            enable_crcs=True,
+        )
+        self._writer.start(profile=self._profile, library=self._library)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self.mcap.finish()
+        finally:
+            self._stream.close()
+            self._atomic.__exit__(exc_type, exc, tb)
+
+    @property
+    def mcap(self) -> Writer:
+        assert self._writer is not None, "use LogWriter as a context manager"
+        return self._writer
+
+    def flush_chunk(self) -> None:
+        self.mcap.flush()
+
+    # -- schemas and channels ----------------------------------------------------------------
+    def schema(self, name: str, encoding: str, data: bytes) -> int:
+        key = (name, encoding)
+        if key not in self._schemas:
+            self._schemas[key] = self.mcap.register_schema(name, encoding, data)
+        return self._schemas[key]
+
+    def channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
+        if topic not in self._channels:
+            self._channels[topic] = self.mcap.register_channel(
+                topic=topic,
+                message_encoding=message_encoding,
+                schema_id=schema_id,
+                metadata=metadata or {},
+            )
+        return self._channels[topic]
+
+    def _topic_channel(self, topic: str, kind: tuple[str, str], make) -> int:
+        if topic in self._channels:
+            if self._channel_schema[topic] != kind:
+                raise WorkbenchError(
+                    f"topic {topic} has type {self._channel_schema[topic]}, cannot write {kind}"
+                )
+            return self._channels[topic]
+        cid = make()
+        self._channel_schema[topic] = kind
+        return cid
+
+    def ros2_channel(self, topic: str, datatype: str) -> int:
+        """Channel of ROS 2 `datatype` (e.g. "sensor_msgs/msg/PointCloud2"), cdr-encoded."""
+
+        def make() -> int:
+            text = msgdef(datatype)
+            sid = self.schema(datatype, "ros2msg", text.encode())
+            if sid not in self._encoders:
+                self._encoders[sid] = serialize_dynamic(datatype, text)[datatype]
+            return self.channel(topic, "cdr", sid)
+
+        return self._topic_channel(topic, ("ros2", datatype), make)
+
+    def protobuf_channel(self, topic: str, message_class) -> int:
+        name = message_class.DESCRIPTOR.full_name
+
+        def make() -> int:
+            fds = build_file_descriptor_set(message_class).SerializeToString()
+            return self.channel(topic, "protobuf", self.schema(name, "protobuf", fds))
+
+        return self._topic_channel(topic, ("protobuf", name), make)
+
+    def json_channel(self, topic: str, schema_name: str, json_schema: dict) -> int:
+        def make() -> int:
+            data = json.dumps(json_schema).encode()
+            return self.channel(topic, "json", self.schema(schema_name, "jsonschema", data))
+
+        return self._topic_channel(topic, ("json", schema_name), make)
+
+    # -- messages ----------------------------------------------------------------------------
+    def write_raw(
+        self, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+        sequence: int | None = None,
+    ) -> None:
+        if sequence is None:
+            sequence = self._sequence.get(channel_id, 0)
+            self._sequence[channel_id] = sequence + 1
+        self.mcap.add_message(
+            channel_id=channel_id,
+            log_time=int(log_time_ns),
+            data=data,
+            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+            sequence=sequence,
+        )
+
+    def write_ros2(self, topic: str, datatype: str, message: dict, log_time_ns: int, **kw) -> None:
+        cid = self.ros2_channel(topic, datatype)
+        sid = self._schemas[(datatype, "ros2msg")]
+        self.write_raw(cid, self._encoders[sid](message), log_time_ns, **kw)
+
+    def write_protobuf(self, topic: str, message, log_time_ns: int, **kw) -> None:
+        cid = self.protobuf_channel(topic, type(message))
+        self.write_raw(cid, message.SerializeToString(), log_time_ns, **kw)
+
+    def write_json(self, topic: str, schema_name: str, json_schema: dict, obj, log_time_ns: int,
+                   **kw) -> None:
+        cid = self.json_channel(topic, schema_name, json_schema)
+        self.write_raw(cid, json.dumps(obj, separators=(",", ":")).encode(), log_time_ns, **kw)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self.mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0,
+                       create_time_ns: int | None = None) -> None:
+        self.mcap.add_attachment(
+            create_time=time.time_ns() if create_time_ns is None else create_time_ns,
+            log_time=log_time_ns, name=name, media_type=media_type, data=data,
+        )
