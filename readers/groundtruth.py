@@ -1,0 +1,128 @@
+"""Ground-truth and detection channels: the documented form that the simulator and importers
+write and that training and eval read. Users can write their own logs in this form.
+
+Channels (defaults):
+- `/gt/boxes` (JSON, schema `motion_workbench.Boxes`): every object's 3D box with class, id and
+  velocity, one message per LiDAR sweep, `log_time` = the sweep's `t_ns`.
+- `/gt/detections` (same schema): a detector's boxes: no velocity (null), with a score.
+- `/gt/points` (ROS 2 PointCloud2): row-for-row with the LiDAR cloud of the same `t_ns`, fields
+  `vx, vy, vz` (float32, m/s over the ground, sensor axes), `instance_id` (int32, -1 = static
+  world) and `class_id` (uint16, index into `CLASSES`).
+Boxes are in the sensor frame of the sweep (`frame_id`) at the sweep time; `center` is the box
+centre, `size` is (length, width, height) in m, `yaw` in rad about z, `velocity` (vx, vy, vz)
+m/s over the ground in sensor axes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.errors import DecodeError
+
+__all__ = [
+    "BOXES_SCHEMA",
+    "BOXES_SCHEMA_NAME",
+    "CLASSES",
+    "LABELLED_CLASSES",
+    "POINTS_TOPIC",
+    "BOXES_TOPIC",
+    "DETECTIONS_TOPIC",
+    "Box",
+    "boxes_to_json",
+    "boxes_from_json",
+    "point_gt_dtype",
+]
+
+BOXES_TOPIC = "/gt/boxes"
+DETECTIONS_TOPIC = "/gt/detections"
+POINTS_TOPIC = "/gt/points"
+
+# Index = class_id in `/gt/points`. "background" is the static world.
+CLASSES = (
+    "background", "car", "truck", "bus", "pedestrian", "cyclist",
+    "dog", "animal", "stroller", "scooter", "wheelchair", "cart", "construction", "odd",
+    "parked_car", "other",
+)
+# What a paper-style label pipeline sees (detector channel): everything else is "unseen".
+LABELLED_CLASSES = ("car", "pedestrian")
+
+BOXES_SCHEMA_NAME = "motion_workbench.Boxes"
+BOXES_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "frame_id": {"type": "string"},
+        "boxes": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "id": {"type": "integer"},
+                    "class": {"type": "string"},
+                    "center": {"type": "array", "items": {"type": "number"}},
+                    "size": {"type": "array", "items": {"type": "number"}},
+                    "yaw": {"type": "number"},
+                    "velocity": {"type": ["array", "null"], "items": {"type": "number"}},
+                    "score": {"type": "number"},
+                },
+                "required": ["id", "class", "center", "size", "yaw"],
+            },
+        },
+    },
+    "required": ["t_ns", "frame_id", "boxes"],
+}
+
+
+@dataclass(frozen=True)
+class Box:
+    id: int
+    cls: str
+    center: np.ndarray  # (3,) m
+    size: np.ndarray  # (3,) length, width, height m
+    yaw: float  # rad
+    velocity: np.ndarray | None = None  # (3,) m/s or None (detections)
+    score: float = 1.0
+
+
+def boxes_to_json(t_ns: int, frame_id: str, boxes: list[Box]) -> dict:
+    return {
+        "t_ns": int(t_ns),
+        "frame_id": frame_id,
+        "boxes": [
+            {
+                "id": int(b.id), "class": b.cls,
+                "center": [float(v) for v in b.center], "size": [float(v) for v in b.size],
+                "yaw": float(b.yaw),
+                "velocity": None if b.velocity is None else [float(v) for v in b.velocity],
+                "score": float(b.score),
+            }
+            for b in boxes
+        ],
+    }
+
+
+def boxes_from_json(data: bytes | str | dict) -> tuple[int, str, list[Box]]:
+    try:
+        obj = json.loads(data) if not isinstance(data, dict) else data
+        out = []
+        for b in obj["boxes"]:
+            v = b.get("velocity")
+            out.append(Box(
+                id=int(b["id"]), cls=str(b["class"]),
+                center=np.asarray(b["center"], np.float64).reshape(3),
+                size=np.asarray(b["size"], np.float64).reshape(3),
+                yaw=float(b["yaw"]),
+                velocity=None if v is None else np.asarray(v, np.float64).reshape(3),
+                score=float(b.get("score", 1.0)),
+            ))
+        return int(obj["t_ns"]), str(obj["frame_id"]), out
+    except (KeyError, TypeError, ValueError) as e:
+        raise DecodeError(f"malformed boxes message: {e!r}") from e
+
+
+def point_gt_dtype() -> np.dtype:
+    return np.dtype([("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4"), ("instance_id", "<i4"),
+                     ("class_id", "<u2")])
