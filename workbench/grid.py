@@ -23,6 +23,7 @@ __all__ = [
     "ALIGN_CORNERS",
     "GridConfig",
     "cell_centers",
+    "cell_values_at",
     "crop_like",
     "curr_from_prev",
     "metric_to_cell",
@@ -95,6 +96,16 @@ def point_cells(grid: GridConfig, xyz: torch.Tensor) -> tuple[torch.Tensor, torc
     j = torch.floor((xyz[:, 0] - grid.x_min_m) / grid.cell_m).long()
     ok = (k >= 0) & (k < grid.Z) & (i >= 0) & (i < grid.H) & (j >= 0) & (j < grid.W)
     return torch.stack([k, i, j], dim=1), ok
+
+
+def cell_values_at(grid: GridConfig, values: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Project a grid onto points: (C, H, W) values, (N, 2) metric x, y -> (N, C), 0 outside."""
+    C = values.shape[0]
+    ij = metric_to_cell(grid, xy)
+    out = np.zeros((xy.shape[0], C), dtype=values.dtype)
+    ok = ij[:, 0] >= 0
+    out[ok] = values[:, ij[ok, 0], ij[ok, 1]].T
+    return out
 
 
 def cell_centers(grid: GridConfig) -> np.ndarray:
