@@ -1,0 +1,215 @@
+"""Encoders for the new channels of an annotated log (the contract of DESIGN.md §4).
+
+Foxglove protobuf (default, whatever the input's encoding):
+- `/motion/velocity_grid`: `foxglove.Grid`, float32 fields vx, vy, speed (m/s), sensor frame.
+  The grid's `pose` is the corner of cell (0, 0); columns run along x and rows along y, which is
+  `workbench.grid`'s own layout, so the tensor is written as is, row-major.
+- `/motion/dynamic_grid`: `foxglove.Grid`, float32 field p_dynamic.
+- `/motion/points`: `foxglove.PointCloud`, the input points (sweep order, NaN/zero rows dropped)
+  plus float32 vx, vy and uint8 dynamic.
+- `/motion/objects`: `foxglove.SceneUpdate`: per object an entity `track/<id>` with a cube, a
+  velocity arrow (length = speed * 1 s) and metadata track_id, speed_mps, vx_mps, vy_mps;
+  previous entities are removed with a deletion of type ALL first.
+ROS 2 (`--encoding ros2`), for replay with ROS tools:
+- velocity grid: `sensor_msgs/PointCloud2` organised as the grid (height H, width W) with
+  float32 x, y (cell centres), vx, vy, speed: RViz shows it as a cloud, and no float grid
+  type exists in common ROS messages.
+- dynamic grid: `nav_msgs/OccupancyGrid`, p_dynamic as int8 0..100 (RViz's map display).
+- points: `sensor_msgs/PointCloud2` with the input fields plus vx, vy (float32), dynamic (uint8).
+- objects: `visualization_msgs/MarkerArray`: DELETEALL, then a CUBE, an ARROW and a TEXT per object.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from foxglove_schemas_protobuf.Grid_pb2 import Grid
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+from readers import Sweep
+from readers.ros2_encode import header, pointcloud2
+from readers.transforms import from_xyz_yaw, to_quat_xyzw
+from readers.writer import LogWriter
+from workbench.frame import MotionFrame
+from workbench.grid import cell_centers
+
+__all__ = ["Encoding", "OutputTopics", "MotionChannelWriter"]
+
+
+class Encoding(enum.Enum):
+    FOXGLOVE = "foxglove"
+    ROS2 = "ros2"
+
+
+@dataclass(frozen=True)
+class OutputTopics:
+    velocity_grid: str = "/motion/velocity_grid"
+    dynamic_grid: str = "/motion/dynamic_grid"
+    points: str = "/motion/points"
+    objects: str = "/motion/objects"
+
+
+def _set_time(ts, t_ns: int) -> None:
+    ts.seconds, ts.nanos = divmod(int(t_ns), 1_000_000_000)
+
+
+def _set_pose(pose, m: np.ndarray) -> None:
+    q, t = to_quat_xyzw(m)
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in t)
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+        float(v) for v in q
+    )
+
+
+def _packed(name: str, offset: int, dtype: int) -> PackedElementField:
+    return PackedElementField(name=name, offset=offset, type=dtype)
+
+
+_F32 = PackedElementField.FLOAT32
+_U8 = PackedElementField.UINT8
+
+
+def _grid_msg(frame: MotionFrame, names: list[str], layers: np.ndarray) -> Grid:
+    """layers (K, H, W) float32 -> foxglove.Grid with K float32 fields, interleaved per cell."""
+    K, H, W = layers.shape
+    g = frame.grid
+    msg = Grid(frame_id=frame.frame_id, column_count=W, row_stride=W * 4 * K, cell_stride=4 * K)
+    _set_time(msg.timestamp, frame.t_ns)
+    _set_pose(msg.pose, from_xyz_yaw(g.x_min_m, g.y_min_m, 0.0, 0.0))
+    msg.cell_size.x = msg.cell_size.y = g.cell_m
+    msg.fields.extend(_packed(n, 4 * k, _F32) for k, n in enumerate(names))
+    msg.data = np.ascontiguousarray(layers.transpose(1, 2, 0), dtype="<f4").tobytes()  # (H, W, K)
+    return msg
+
+
+def _point_records(sweep: Sweep, frame: MotionFrame) -> np.ndarray:
+    names = list(sweep.fields) + ["vx", "vy"]
+    dt = np.dtype([(n, "<f4") for n in names] + [("dynamic", "u1")])
+    rec = np.empty(len(sweep), dtype=dt)
+    for k, n in enumerate(sweep.fields):
+        rec[n] = sweep.points[:, k]
+    rec["vx"] = frame.point_velocity[:, 0]
+    rec["vy"] = frame.point_velocity[:, 1]
+    rec["dynamic"] = frame.point_dynamic
+    return rec
+
+
+class MotionChannelWriter:
+    """Writes one frame's four motion channels through a `LogWriter`."""
+
+    def __init__(self, writer: LogWriter, encoding: Encoding = Encoding.FOXGLOVE,
+                 topics: OutputTopics = OutputTopics()) -> None:
+        self.w = writer
+        self.encoding = encoding
+        self.topics = topics
+
+    def write(self, sweep: Sweep, frame: MotionFrame) -> None:
+        if self.encoding is Encoding.FOXGLOVE:
+            self._write_foxglove(sweep, frame)
+        else:
+            self._write_ros2(sweep, frame)
+
+    # -- foxglove ----------------------------------------------------------------------------
+    def _write_foxglove(self, sweep: Sweep, frame: MotionFrame) -> None:
+        t = frame.t_ns
+        speed = np.hypot(frame.velocity[0], frame.velocity[1])
+        vel = np.concatenate([frame.velocity, speed[None]], 0).astype(np.float32)
+        self.w.write_protobuf(self.topics.velocity_grid, _grid_msg(frame, ["vx", "vy", "speed"], vel), t)
+        self.w.write_protobuf(self.topics.dynamic_grid,
+                              _grid_msg(frame, ["p_dynamic"], frame.dynamic_prob[None].astype(np.float32)), t)
+        rec = _point_records(sweep, frame)
+        cloud = PointCloud(frame_id=frame.frame_id, point_stride=rec.dtype.itemsize,
+                           data=rec.tobytes())
+        _set_time(cloud.timestamp, t)
+        cloud.pose.orientation.w = 1.0
+        cloud.fields.extend(_packed(n, rec.dtype.fields[n][1], _U8 if n == "dynamic" else _F32)
+                            for n in rec.dtype.names)
+        self.w.write_protobuf(self.topics.points, cloud, t)
+        self.w.write_protobuf(self.topics.objects, self._scene(frame), t)
+
+    def _scene(self, frame: MotionFrame) -> SceneUpdate:
+        up = SceneUpdate()
+        d = up.deletions.add(type=SceneEntityDeletion.ALL)
+        _set_time(d.timestamp, frame.t_ns)
+        for obj in frame.objects:
+            e = up.entities.add(frame_id=frame.frame_id, id=f"track/{obj.track_id}")
+            _set_time(e.timestamp, frame.t_ns)
+            cx, cy, cz = (float(v) for v in obj.center_m)
+            cube = e.cubes.add()
+            _set_pose(cube.pose, from_xyz_yaw(cx, cy, cz, obj.yaw_rad))
+            cube.size.x, cube.size.y, cube.size.z = (float(v) for v in obj.size_m)
+            cube.color.r, cube.color.g, cube.color.b, cube.color.a = 1.0, 0.5, 0.0, 0.4
+            speed = obj.speed_mps
+            arrow = e.arrows.add(shaft_length=max(speed, 1e-3), shaft_diameter=0.1,
+                                 head_length=0.4, head_diameter=0.3)
+            heading = float(np.arctan2(obj.velocity_mps[1], obj.velocity_mps[0]))
+            _set_pose(arrow.pose, from_xyz_yaw(cx, cy, cz + obj.size_m[2] / 2, heading))
+            arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = 1.0, 1.0, 0.0, 1.0
+            for k, v in (("track_id", obj.track_id), ("speed_mps", f"{speed:.3f}"),
+                         ("vx_mps", f"{obj.velocity_mps[0]:.3f}"),
+                         ("vy_mps", f"{obj.velocity_mps[1]:.3f}")):
+                e.metadata.add(key=k, value=str(v))
+        return up
+
+    # -- ROS 2 -------------------------------------------------------------------------------
+    def _write_ros2(self, sweep: Sweep, frame: MotionFrame) -> None:
+        t, fid, g = frame.t_ns, frame.frame_id, frame.grid
+        H, W = g.shape
+        centres = cell_centers(g).astype(np.float32)
+        cells = np.empty((H, W), dtype=[(n, "<f4") for n in ("x", "y", "vx", "vy", "speed")])
+        cells["x"], cells["y"] = centres[..., 0], centres[..., 1]
+        cells["vx"], cells["vy"] = frame.velocity[0], frame.velocity[1]
+        cells["speed"] = np.hypot(frame.velocity[0], frame.velocity[1])
+        self.w.write_ros2(self.topics.velocity_grid, "sensor_msgs/msg/PointCloud2",
+                          pointcloud2(t, fid, cells.reshape(-1), height=H), t)
+        occ = np.clip(np.rint(frame.dynamic_prob * 100), 0, 100).astype(np.int8)
+        q, p = to_quat_xyzw(from_xyz_yaw(g.x_min_m, g.y_min_m, 0.0, 0.0))
+        self.w.write_ros2(self.topics.dynamic_grid, "nav_msgs/msg/OccupancyGrid", {
+            "header": header(t, fid),
+            "info": {"map_load_time": header(t, fid)["stamp"], "resolution": g.cell_m,
+                     "width": W, "height": H,
+                     "origin": {"position": dict(zip("xyz", map(float, p))),
+                                "orientation": dict(zip("xyzw", map(float, q)))}},
+            "data": occ.tobytes(),
+        }, t)
+        self.w.write_ros2(self.topics.points, "sensor_msgs/msg/PointCloud2",
+                          pointcloud2(t, fid, _point_records(sweep, frame)), t)
+        self.w.write_ros2(self.topics.objects, "visualization_msgs/msg/MarkerArray",
+                          {"markers": self._markers(frame)}, t)
+
+    def _markers(self, frame: MotionFrame) -> list[dict]:
+        t, fid = frame.t_ns, frame.frame_id
+
+        def marker(mid: int, mtype: int, pose: np.ndarray, scale, color, text="", action=0):
+            q, p = to_quat_xyzw(pose)
+            return {
+                "header": header(t, fid), "ns": "motion", "id": mid, "type": mtype,
+                "action": action,
+                "pose": {"position": dict(zip("xyz", map(float, p))),
+                         "orientation": dict(zip("xyzw", map(float, q)))},
+                "scale": dict(zip("xyz", map(float, scale))),
+                "color": dict(zip("rgba", color)), "lifetime": {"sec": 0, "nanosec": 0},
+                "frame_locked": False, "points": [], "colors": [], "texture_resource": "",
+                "texture_format": "", "texture": b"", "mesh_resource": "",
+                "mesh_use_embedded_materials": False, "text": text,
+            }
+
+        out = [marker(0, 1, np.eye(4), (0, 0, 0), (0, 0, 0, 0), action=3)]  # DELETEALL
+        for obj in frame.objects:
+            cx, cy, cz = (float(v) for v in obj.center_m)
+            base = 3 * max(obj.track_id, 0)
+            speed = obj.speed_mps
+            heading = float(np.arctan2(obj.velocity_mps[1], obj.velocity_mps[0]))
+            out.append(marker(base + 1, 1, from_xyz_yaw(cx, cy, cz, obj.yaw_rad), obj.size_m,
+                              (1.0, 0.5, 0.0, 0.4)))
+            out.append(marker(base + 2, 0, from_xyz_yaw(cx, cy, cz + obj.size_m[2] / 2, heading),
+                              (max(speed, 1e-3), 0.1, 0.1), (1.0, 1.0, 0.0, 1.0)))
+            out.append(marker(base + 3, 9, from_xyz_yaw(cx, cy, cz + obj.size_m[2], 0.0),
+                              (0, 0, 0.5), (1.0, 1.0, 1.0, 1.0),
+                              text=f"#{obj.track_id} {speed:.1f} m/s"))
+        return out
