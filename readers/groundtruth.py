@@ -7,10 +7,14 @@ Channels (defaults):
 - `/gt/detections` (same schema): a detector's boxes: no velocity (null), with a score.
 - `/gt/points` (ROS 2 PointCloud2): row-for-row with the LiDAR cloud of the same `t_ns`, fields
   `vx, vy, vz` (float32, m/s over the ground, sensor axes), `instance_id` (int32, -1 = static
-  world) and `class_id` (uint16, index into `CLASSES`).
+  world) and `class_id` (uint16, index into `CLASSES`). Optional extra uint8 fields (read by
+  name; `point_gt_dtype()` is the required part): `is_valid` (0 = flow unknown, e.g. a tracked
+  box with no box at the next timestamp; its vx, vy, vz are NaN) and `is_ground` (1 = within
+  0.3 m of, or below, the map's ground height; eval's "without road" metric drops these).
+  `workbench import av2` writes both (`is_ground` when the log has a map).
 Boxes are in the sensor frame of the sweep (`frame_id`) at the sweep time; `center` is the box
 centre, `size` is (length, width, height) in m, `yaw` in rad about z, `velocity` (vx, vy, vz)
-m/s over the ground in sensor axes.
+m/s over the ground in sensor axes (null = unknown: detections, or a track seen only once).
 """
 
 from __future__ import annotations

@@ -35,11 +35,130 @@ def _main(version: bool = typer.Option(False, "--version", help="Print the versi
 # Commands are added below, one function each.
 
 
+@app.command("info")
+def info_cmd(
+    path: Path = typer.Argument(..., help="An MCAP log."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    quick: bool = typer.Option(False, "--quick",
+                               help="Structure only: skip the full read (CRCs, time order)."),
+    sample: int = typer.Option(10, "--sample", min=1, help="Sweeps sampled per LiDAR topic."),
+):
+    """Channels, schemas, counts, duration, LiDAR/pose sources and health of a log.
+
+    Exits 0 whatever the log's health (it is reported); 2 when PATH is not an MCAP log.
+    """
+    import json
+
+    from workbench.info import info_to_json, log_info, render
+
+    info = log_info(path, sample_sweeps=sample, full_check=not quick)
+    if as_json:
+        typer.echo(json.dumps(info_to_json(info), indent=2))
+    else:
+        render(info)
+
+
+@app.command("view")
+def view_cmd(
+    path: Path = typer.Argument(..., help="A .rrd recording or an annotated .motion.mcap."),
+    web: bool = typer.Option(False, "--web", help="Serve rerun's web viewer instead."),
+    bind: str = typer.Option("127.0.0.1", "--bind", help="Interface the viewer's servers bind."),
+    port: Optional[int] = typer.Option(None, "--port", help="gRPC port (default: 9876 for --web, "
+                                       "a free one otherwise)."),
+    web_port: Optional[int] = typer.Option(None, "--web-port", help="Web viewer HTTP port (9090)."),
+    screenshot: Optional[Path] = typer.Option(None, "--screenshot",
+                                              help="Render headless and save this PNG."),
+    every: int = typer.Option(1, "--every", help="Log every K-th frame (.mcap input)."),
+    start: int = typer.Option(0, "--start", help="First frame index (.mcap input)."),
+    end: Optional[int] = typer.Option(None, "--end", help="Last frame index, inclusive."),
+    point_every: int = typer.Option(1, "--point-every", help="Keep every K-th point."),
+    max_points: int = typer.Option(0, "--max-points", help="At most N points per frame (0: all)."),
+    max_speed: float = typer.Option(10.0, "--max-speed", help="Speed of full HSV saturation, m/s."),
+    window_size: str = typer.Option("1600x900", "--window-size", help="Screenshot size WxH."),
+):
+    """Open a recording (or render an annotated log) in rerun; --web serves it, --screenshot saves a PNG."""
+    from viz.recorder import VizConfig
+    from viz.view import view
+
+    config = VizConfig(max_speed_mps=max_speed, frame_start=start, frame_end=end,
+                       frame_every=every, point_every=point_every, max_points=max_points)
+    out = view(path, web=web, bind=bind, port=port, web_port=web_port, screenshot_to=screenshot,
+               config=config, window_size=window_size)
+    if out is not None:
+        typer.echo(f"wrote {out}")
+
+
+@app.command("train")
+def train_cmd(
+    logs: list[Path] = typer.Argument(..., help="Training MCAP logs (with a /gt boxes channel)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Run folder: checkpoints, loss log, cache."),
+    steps: int = typer.Option(400_000, "--steps", help="Total optimiser steps (across resumes)."),
+    batch: int = typer.Option(4, "--batch", help="Sequences per batch."),
+    sweeps: int = typer.Option(5, "--sweeps", help="Sweeps per sequence."),
+    crop_m: float = typer.Option(32.0, "--crop-m", help="Side of the random square BEV crop, m."),
+    lr: float = typer.Option(3e-4, "--lr", help="Adam learning rate."),
+    lr_step: int = typer.Option(70_000, "--lr-step", help="Steps between learning-rate drops."),
+    lr_gamma: float = typer.Option(0.5, "--lr-gamma", help="Learning-rate factor at each drop."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
+    label_source: str = typer.Option("gt", "--label-source",
+                                     help="gt (/gt/boxes) or detections (/gt/detections + tracker)."),
+    checkpoint_every: int = typer.Option(1000, "--checkpoint-every", help="Steps between checkpoints."),
+    seed: int = typer.Option(0, "--seed", help="Seed of sampling and initialisation."),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Log cache (default OUT/cache)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
+    from workbench.sim.config import parse_enum
+    from workbench.train import LabelSource, TrainConfig, train
+
+    config = TrainConfig(
+        steps=steps, batch_size=batch, num_sweeps=sweeps, crop_m=crop_m, lr=lr,
+        lr_step_steps=lr_step, lr_gamma=lr_gamma, device=device, seed=seed,
+        label_source=parse_enum(LabelSource, label_source, "label source"),
+        checkpoint_every_steps=checkpoint_every,
+        cache_dir=None if cache_dir is None else str(cache_dir),
+    )
+    r = train(config, logs, out, resume=resume, progress=not quiet)
+    typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
+               f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
+
+
+@import_app.command("kitti")
+def import_kitti_cmd(
+    dataset_dir: Path = typer.Argument(..., help="KITTI odometry root (sequences/, poses/)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),
+    sequence: str = typer.Option("00", "--sequence", "-s", help="Sequence number, e.g. 00."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+):
+    """KITTI odometry sequence -> ROS 2 MCAP (PointCloud2 + /tf)."""
+    from workbench.importers import import_kitti
+
+    s = import_kitti(dataset_dir, out, sequence=sequence, overwrite=force)
+    typer.echo(f"wrote {s.path}: {s.sweeps} sweeps, {s.points} points, {s.duration_s:.2f} s")
+
+
+@import_app.command("av2")
+def import_av2_cmd(
+    log_dir: Path = typer.Argument(..., help="One Argoverse 2 sensor log folder."),
+    out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+):
+    """Argoverse 2 sensor log -> ROS 2 MCAP (PointCloud2 + /tf + /gt ground truth)."""
+    from workbench.importers import import_av2
+
+    s = import_av2(log_dir, out, overwrite=force)
+    typer.echo(f"wrote {s.path}: {s.sweeps} sweeps, {s.points} points, {s.duration_s:.2f} s, "
+               f"ground truth for {s.notes['gt_sweeps']} sweeps")
+
+
 def main() -> None:  # pragma: no cover
     try:
         app()
     except WorkbenchError as e:
-        _fail(e)
+        # Outside the typer app a typer.Exit would surface as a traceback: exit directly.
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,6 +22,10 @@ __all__ = [
     "ConfigError",
     "CheckpointError",
     "OutputExistsError",
+    "ViewerError",
+    "DatasetLayoutError",
+    "MissingDependencyError",
+    "InputError",
 ]
 
 
@@ -79,3 +83,19 @@ class CheckpointError(DeterministicError):
 
 class OutputExistsError(DeterministicError):
     """The output exists and overwriting was not asked for, or it is the input itself."""
+
+
+class DatasetLayoutError(DeterministicError):
+    """A dataset folder to import does not have the expected layout (missing or malformed files)."""
+
+
+class MissingDependencyError(DeterministicError):
+    """An optional dependency needed for this operation is not installed."""
+
+
+class InputError(DeterministicError, ValueError):
+    """A library call got an argument of the wrong shape, dtype or value (the message says which)."""
+
+
+class ViewerError(WorkbenchError):
+    """The rerun viewer could not be started or did not produce what was asked (a screenshot)."""

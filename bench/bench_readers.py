@@ -1,0 +1,103 @@
+"""Sweep reading throughput vs plain mcap iteration, side by side, per chunk compression.
+
+    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 3]
+
+For each of none / lz4 / zstd, writes a log of `--sweeps` PointCloud2 sweeps (32-byte points:
+x, y, z, intensity float32, t uint32 ns, ring uint16) with /tf at 20 Hz and a /tf_static mount,
+then times (best of `--repeat`, interleaved):
+  baseline: `mcap.reader.make_reader(f).iter_messages()` over the whole file;
+  readers:  `open_log(path).sweeps()` (decode + pose lookup, untwist off).
+Prints sweeps/s for both and the ratio readers/baseline (target >= 0.8).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mcap.reader import make_reader  # noqa: E402
+
+from readers import open_log  # noqa: E402
+from readers.ros2_encode import pointcloud2, transform_stamped  # noqa: E402
+from readers.transforms import from_xyz_yaw  # noqa: E402
+from readers.writer import Compression, LogWriter  # noqa: E402
+
+PC2, TF = "sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage"
+DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "ring"],
+                  "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2"],
+                  "offsets": [0, 4, 8, 16, 20, 24], "itemsize": 32})
+
+
+def write_log(path: Path, n_sweeps: int, n_points: int, compression: Compression) -> None:
+    rng = np.random.default_rng(0)
+    t0, period = 1_700_000_000_000_000_000, 100_000_000
+    cloud = np.zeros(n_points, DTYPE)
+    ang = rng.uniform(-np.pi, np.pi, n_points)
+    rad = rng.uniform(2, 80, n_points)
+    cloud["x"], cloud["y"] = rad * np.cos(ang), rad * np.sin(ang)
+    cloud["z"] = rng.normal(0, 1, n_points)
+    cloud["intensity"] = rng.integers(0, 255, n_points)
+    cloud["t"] = np.sort(rng.integers(0, period, n_points))
+    cloud["ring"] = rng.integers(0, 128, n_points)
+    with LogWriter(path, compression=compression) as w:
+        w.write_ros2("/tf_static", TF, {"transforms": [transform_stamped(
+            t0, "base_link", "lidar", from_xyz_yaw(1.0, 0, 1.8, 0))]}, t0)
+        events = [(t0 + k * period // 2, "/tf") for k in range(2 * n_sweeps + 3)]
+        events += [(t0 + i * period + 1, "/lidar") for i in range(n_sweeps)]
+        for t, topic in sorted(events):
+            if topic == "/tf":
+                pose = from_xyz_yaw(10.0 * (t - t0) / 1e9, 0, 0, 0.1 * (t - t0) / 1e9)
+                w.write_ros2("/tf", TF, {"transforms": [
+                    transform_stamped(t, "odom", "base_link", pose)]}, t)
+            else:
+                cloud["x"] += 0.01  # not byte-identical sweeps, as in a real log
+                w.write_ros2("/lidar", PC2, pointcloud2(t, "lidar", cloud), t)
+
+
+def time_baseline(path: Path) -> float:
+    t = time.perf_counter()
+    with open(path, "rb") as f:
+        for _ in make_reader(f).iter_messages():
+            pass
+    return time.perf_counter() - t
+
+
+def time_readers(path: Path) -> tuple[float, int]:
+    t = time.perf_counter()
+    n = sum(1 for _ in open_log(path).sweeps())
+    return time.perf_counter() - t, n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sweeps", type=int, default=50)
+    ap.add_argument("--points", type=int, default=120_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), best of {args.repeat}")
+    print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "
+          f"{'ratio':>6}")
+    with tempfile.TemporaryDirectory() as d:
+        for comp in (Compression.NONE, Compression.LZ4, Compression.ZSTD):
+            path = Path(d) / f"bench_{comp.name.lower()}.mcap"
+            write_log(path, args.sweeps, args.points, comp)
+            base, ours, n = [], [], 0
+            for _ in range(args.repeat):
+                base.append(time_baseline(path))
+                dt, n = time_readers(path)
+                ours.append(dt)
+            assert n == args.sweeps, (n, args.sweeps)
+            b, o = args.sweeps / min(base), args.sweeps / min(ours)
+            print(f"{comp.name.lower():>11} {path.stat().st_size / 1e6:7.1f} {b:14.1f} {o:17.1f} "
+                  f"{o / b:6.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""From a structured point view to the `Sweep` column layout, and the decoder protocol.
+
+Columns (all float32): `x, y, z`, then `intensity`, then `time_offset_ns`, then every other
+field in offset order (a field with `count > 1` becomes `name_0 .. name_{count-1}`).
+
+- **Intensity** is the first of `intensity`, `reflectance`, `i` (case-insensitive). Its raw value
+  is kept, never rescaled (drivers use 0..1, 0..255 or 0..65535: the scale is the driver's).
+- **Per-point time** is the first field named (case-insensitive) `time_offset_ns`, `t`, `time`,
+  `timestamp`, `offset_time`, `time_offset`, `time_stamp` or `ts`, converted to float32 ns
+  relative to the cloud's stamp. The unit comes from the dtype and the magnitude (the max |v| over
+  a sample of the values):
+  - integer types: ns relative to the stamp (Ouster `t` uint32, Livox `offset_time` uint32);
+  - floats with max |v| > 1e17: absolute ns;
+  - floats with max |v| > 1e8 (later than 1973 in seconds): absolute seconds (Hesai, Robosense
+    `timestamp` float64); the stamp is subtracted in float64 before the conversion;
+  - other floats: seconds relative to the stamp (Velodyne ROS driver `time` float32).
+- **Invalid returns**: rows whose x, y, z are non-finite, or all exactly zero (the "no return"
+  many drivers emit in organised clouds) are dropped, whatever `is_dense` says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from readers.sweep import TIME_FIELD
+from workbench.errors import DecodeError
+
+__all__ = ["CloudDecoder", "DecodedCloud", "INTENSITY_NAMES", "TIME_NAMES",
+           "points_from_structured"]
+
+INTENSITY_NAMES = ("intensity", "reflectance", "i")
+TIME_NAMES = (TIME_FIELD, "t", "time", "timestamp", "offset_time", "time_offset", "time_stamp",
+              "ts")
+
+
+@dataclass(frozen=True)
+class DecodedCloud:
+    """One decoded cloud message.
+
+    `points` (N, C) float32 named by `fields` (x, y, z first), in the cloud's own coordinates.
+    `frame_from_cloud` (4, 4) is the pose a message may carry of its points in `frame_id`
+    (foxglove.PointCloud `pose`), None when the points are in `frame_id` itself (PointCloud2).
+    `dropped` counts the invalid returns removed.
+    """
+
+    t_ns: int
+    frame_id: str
+    points: np.ndarray
+    fields: tuple[str, ...]
+    frame_from_cloud: np.ndarray | None = None
+    dropped: int = 0
+
+
+class CloudDecoder(Protocol):
+    """One point-cloud encoding. Register an instance in `readers.decoders.DECODERS` (or pass
+    a list to `open_log(decoders=...)`): it is found by (schema encoding, schema name)."""
+
+    schema_encoding: str  # e.g. "ros2msg", "protobuf"
+    schema_names: tuple[str, ...]  # e.g. ("sensor_msgs/msg/PointCloud2",)
+
+    def decode(self, data: bytes) -> DecodedCloud:
+        """Decode one message payload; raise `DecodeError` on malformed input."""
+        ...
+
+
+def _time_scale(col: np.ndarray, stamp_ns: int) -> tuple[str, float]:
+    """("rel_ns" | "abs_ns" | "abs_s" | "rel_s", scale) for a per-point time column."""
+    if col.dtype.kind in "iu":
+        return "rel_ns", 1.0
+    sample = col[..., :: max(1, col.shape[-1] // 1024)].astype(np.float64).reshape(-1)
+    sample = sample[np.isfinite(sample)]
+    top = float(np.abs(sample).max()) if sample.size else 0.0
+    if top > 1e17:
+        return "abs_ns", 1.0
+    if top > 1e8:
+        return "abs_s", 1e9
+    return "rel_s", 1e9
+
+
+def _pick(names_lower: dict[str, str], wanted: tuple[str, ...]) -> str | None:
+    for w in wanted:
+        if w in names_lower:
+            return names_lower[w]
+    return None
+
+
+def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "cloud"
+                           ) -> tuple[np.ndarray, tuple[str, ...], int]:
+    """Structured view (any shape, e.g. (H, W)) -> ((N, C) float32, fields, dropped).
+
+    One pass per column straight from the (strided, possibly byte-swapped) view into the output,
+    so the payload is read once and never copied whole. The result is a transposed view of a
+    (C, N) array: each column is contiguous (Fortran order); use `np.ascontiguousarray` where
+    row-major matters.
+    """
+    names = view.dtype.names or ()
+    lower = {}
+    for n in names:
+        lower.setdefault(n.lower(), n)
+    missing = [a for a in ("x", "y", "z") if a not in lower]
+    if missing:
+        raise DecodeError(f"{what}: no {'/'.join(missing)} field; fields are {list(names)}")
+    xyz = [lower["x"], lower["y"], lower["z"]]
+    for n in xyz:
+        if view.dtype.fields[n][0].shape:
+            raise DecodeError(f"{what}: field {n!r} has count > 1; expected a scalar coordinate")
+    intensity = _pick(lower, INTENSITY_NAMES)
+    time = _pick(lower, TIME_NAMES)
+    order = xyz + [n for n in (intensity, time) if n is not None]
+    order += sorted((n for n in names if n not in order), key=lambda n: view.dtype.fields[n][1])
+
+    columns: list[tuple[str, int]] = []  # (source field, width)
+    out_names: list[str] = []
+    for n in order:
+        shape = view.dtype.fields[n][0].shape
+        width = int(np.prod(shape)) if shape else 1
+        columns.append((n, width))
+        if n == intensity:
+            out_names.append("intensity")
+        elif n == time:
+            out_names.append(TIME_FIELD)
+        elif n in xyz:
+            out_names.append(n.lower())
+        elif width == 1:
+            out_names.append(n)
+        else:
+            out_names += [f"{n}_{k}" for k in range(width)]
+
+    if len(set(out_names)) != len(out_names):
+        raise DecodeError(f"{what}: fields {list(names)} map to duplicate columns {out_names}")
+    # Column-major: each column is one contiguous write (about 1.5x faster than strided
+    # writes into a row-major array); `points` is the (N, C) transpose view of it.
+    n_points = int(np.prod(view.shape))
+    cols = np.empty((len(out_names), n_points), np.float32)  # (C, N)
+    grid = cols.reshape((len(out_names),) + view.shape)  # (C, *view.shape), a view of `cols`
+    c = 0
+    for n, width in columns:
+        src = view[n]  # strided view, no copy (also for organised clouds with padded rows)
+        if n == time:
+            kind, scale = _time_scale(src, stamp_ns)
+            if kind == "abs_s":  # subtract in float64 first: float32 seconds since 1970 is ~100 s
+                sec, nsec = divmod(stamp_ns, 1_000_000_000)
+                grid[c] = (src - float(sec)) * 1e9 - float(nsec)
+            elif kind == "abs_ns":
+                grid[c] = src - float(stamp_ns)
+            elif kind == "rel_s":
+                grid[c] = src
+                grid[c] *= np.float32(scale)
+            else:
+                grid[c] = src
+        elif width == 1:
+            grid[c] = src
+        else:
+            grid[c:c + width] = np.moveaxis(src, -1, 0)  # (..., width) -> (width, ...)
+        c += width
+
+    x, y, z = cols[0], cols[1], cols[2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        r2 = x * x
+        r2 += y * y
+        r2 += z * z
+        valid = (r2 > 0) & (r2 < np.inf)  # NaN compares false: drops NaN, inf and (0, 0, 0)
+    dropped = int(valid.size - np.count_nonzero(valid))
+    out = cols.T  # (N, C)
+    if dropped:
+        out = cols[:, valid].T
+    return out, tuple(out_names), dropped

@@ -1,0 +1,142 @@
+"""The MCAP format's own conformance suite: every variant read by both of McapSource's paths.
+
+Each JSON in ../shared/data/mcap-conformance lists the records of one .mcap variant in file order
+(chunk and message-index records implied by the `ch`/`mx` features). The test builds the binary
+as the official generator does (`pad`: `01 FF FF` appended to every record but Message, Chunk,
+DataEnd and Footer; chunk contents unpadded), proves the build byte-exact by recomputing the
+JSON's own data-section and summary CRCs, then reads it.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from pathlib import Path
+
+import pytest
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
+    MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset,
+)
+
+from readers.mcap_io import McapSource
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "mcap-conformance"
+FILES = sorted(DATA.glob("*/*.json")) if DATA.is_dir() else []
+MAGIC = b"\x89MCAP0\r\n"
+PAD = b"\x01\xff\xff"
+CLASSES = {c.__name__: c for c in (Attachment, AttachmentIndex, Channel, ChunkIndex, DataEnd,
+                                   Footer, Header, Message, Metadata, MetadataIndex, Schema,
+                                   Statistics, SummaryOffset)}
+UNPADDED = (Opcode.MESSAGE, Opcode.CHUNK, Opcode.DATA_END, Opcode.FOOTER)
+INT_KEYED = ("channel_message_counts", "message_index_offsets")
+
+
+def _record(entry: dict):
+    fields = {}
+    for name, value in entry["fields"]:
+        if isinstance(value, list):
+            value = bytes(int(b) for b in value)
+        elif isinstance(value, dict):
+            value = {int(k): int(v) for k, v in value.items()} if name in INT_KEYED else value
+        elif name not in ("name", "encoding", "topic", "message_encoding", "media_type",
+                          "compression", "library", "profile"):
+            value = int(value)
+        fields[name] = value
+    return CLASSES[entry["type"]](**fields)
+
+
+def _serialise(record, pad: bool) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    raw = builder.end()
+    opcode = raw[0]
+    if not pad or opcode in UNPADDED:
+        return raw
+    body = raw[9:] + PAD
+    return struct.pack("<BQ", opcode, len(body)) + body
+
+
+def build(spec: dict) -> tuple[bytes, list]:
+    """The variant's bytes, and its parsed record list (summary included)."""
+    features = set(spec["meta"]["variant"]["features"])
+    pad, chunked = "pad" in features, "ch" in features
+    records = [_record(e) for e in spec["records"]]
+    out = bytearray(MAGIC)
+    chunk = bytearray()
+    indexes: dict[int, list[tuple[int, int]]] = {}
+    times: list[int] = []
+    in_data = True
+    for rec in records:
+        if isinstance(rec, DataEnd):
+            in_data = False
+            if chunked:
+                chunk_start = len(out)
+                out += _serialise(Chunk(compression="", data=bytes(chunk),
+                                        message_start_time=min(times, default=0),
+                                        message_end_time=max(times, default=0),
+                                        uncompressed_crc=zlib.crc32(chunk),
+                                        uncompressed_size=len(chunk)), pad)
+                assert chunk_start > 0
+                if "mx" in features:
+                    for cid, entries in indexes.items():
+                        out += _serialise(MessageIndex(cid, entries), pad)
+            assert rec.data_section_crc == zlib.crc32(out), "builder does not match the suite"
+        if isinstance(rec, Footer):
+            summary = bytes(out[rec.summary_start or len(out):])
+            footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, rec.summary_start,
+                                      rec.summary_offset_start)
+            assert rec.summary_crc == zlib.crc32(footer_head, zlib.crc32(summary)), \
+                "builder does not match the suite (summary CRC)"
+        if in_data and chunked and isinstance(rec, (Schema, Channel, Message)):
+            if isinstance(rec, Message):
+                indexes.setdefault(rec.channel_id, []).append((rec.log_time, len(chunk)))
+                times.append(rec.log_time)
+            chunk += _serialise(rec, False)
+        else:
+            out += _serialise(rec, pad)
+    out += MAGIC
+    return bytes(out), records
+
+
+def _data_records(records: list, kind) -> list:
+    out = []
+    for rec in records:
+        if isinstance(rec, DataEnd):
+            break
+        if isinstance(rec, kind):
+            out.append(rec)
+    return out
+
+
+@pytest.mark.skipif(not FILES, reason=f"conformance suite not found at {DATA}")
+@pytest.mark.parametrize("recover", [False, True], ids=["normal", "recovery"])
+@pytest.mark.parametrize("spec_path", FILES, ids=[p.stem for p in FILES])
+def test_variant_reads_exactly_its_records(spec_path: Path, recover: bool, tmp_path):
+    """Schemas, channels, messages (log-time order), attachments and metadata come out exactly."""
+    data, records = build(json.loads(spec_path.read_text()))
+    path = tmp_path / "variant.mcap"
+    path.write_bytes(data)
+    src = McapSource(path, recover=recover)
+    assert src.mode == ("scan" if recover else src.mode)
+    assert src.health.ok, src.health.problems
+    assert src.schemas == {s.id: s for s in _data_records(records, Schema)}
+    assert src.channels == {c.id: c for c in _data_records(records, Channel)}
+    got = list(src.iter_messages())
+    expected = sorted(_data_records(records, Message), key=lambda m: m.log_time)
+    assert [m for _, _, m in got] == expected
+    for schema, channel, message in got:
+        assert channel == src.channels[message.channel_id]
+        assert schema == (src.schemas[channel.schema_id] if channel.schema_id else None)
+    assert list(src.iter_attachments()) == _data_records(records, Attachment)
+    assert list(src.iter_metadata()) == _data_records(records, Metadata)
+
+
+def test_suite_has_every_variant():
+    """All 416 variants are present when the shared folder is."""
+    if not FILES:
+        pytest.skip(f"conformance suite not found at {DATA}")
+    assert len(FILES) == 416

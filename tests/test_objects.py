@@ -1,0 +1,154 @@
+"""Moving-object extraction: DBSCAN over (x, y, s*v) and rotated boxes per cluster."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workbench.errors import ConfigError
+from workbench.grid import GridConfig, cell_centers
+from workbench.objects import ObjectConfig, extract_objects, min_area_rect, points_in_box
+
+GRID = GridConfig.square(10.0)  # 100 x 100 cells of 0.2 m
+
+
+def _frame(blobs):
+    """(velocity (2,H,W), dynamic_prob (H,W)) with each blob (mask (H,W), (vx, vy)) painted in."""
+    velocity = np.zeros((2, *GRID.shape), np.float32)
+    prob = np.zeros(GRID.shape, np.float32)
+    for mask, v in blobs:
+        velocity[:, mask] = np.asarray(v, np.float32)[:, None]
+        prob[mask] = 0.9
+    return velocity, prob
+
+
+def _rect_mask(cx, cy, length, width, yaw=0.0):
+    """Cells whose centres lie inside a rotated rectangle."""
+    xy = cell_centers(GRID).reshape(-1, 2)
+    inside = points_in_box(xy, np.array([cx, cy]), np.array([length, width]), yaw)
+    return inside.reshape(GRID.shape)
+
+
+def test_touching_blobs_with_different_velocities_are_split():
+    """Two touching blobs moving 3 m/s apart become two objects with their own velocities."""
+    left = _rect_mask(-1.0, 0.0, 2.0, 1.6)  # x in (-2, 0)
+    right = _rect_mask(1.0, 0.0, 2.0, 1.6)  # x in (0, 2): shares an edge with `left`
+    assert not (left & right).any()
+    velocity, prob = _frame([(left, (2.0, 0.0)), (right, (-1.0, 0.0))])
+    objects = extract_objects(velocity, prob, GRID, None, ObjectConfig())
+    assert len(objects) == 2
+    by_x = sorted(objects, key=lambda o: o.center_m[0])
+    np.testing.assert_allclose(by_x[0].velocity_mps, [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(by_x[1].velocity_mps, [-1.0, 0.0], atol=1e-6)
+    assert by_x[0].num_cells == left.sum() and by_x[1].num_cells == right.sum()
+
+
+def test_touching_blobs_with_equal_velocities_stay_one_object():
+    """The same two touching blobs moving together form one object (the split is the velocity's)."""
+    both = _rect_mask(-1.0, 0.0, 2.0, 1.6) | _rect_mask(1.0, 0.0, 2.0, 1.6)
+    velocity, prob = _frame([(both, (2.0, 0.0))])
+    objects = extract_objects(velocity, prob, GRID, None)
+    assert len(objects) == 1
+    np.testing.assert_allclose(objects[0].size_m[:2], [4.0, 1.6], atol=1e-6)
+
+
+def test_rotated_rectangle_box_recovers_yaw_and_size():
+    """A 4.4 m x 1.8 m car rotated by 30 degrees gets its yaw and size back within a cell."""
+    yaw = np.deg2rad(30.0)
+    mask = _rect_mask(2.0, -1.0, 4.4, 1.8, yaw)
+    v = 5.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    velocity, prob = _frame([(mask, v)])
+    (obj,) = extract_objects(velocity, prob, GRID, None)
+    assert abs(obj.yaw_rad - yaw) < np.deg2rad(4.0)
+    np.testing.assert_allclose(obj.size_m[:2], [4.4, 1.8], atol=GRID.cell_m)
+    np.testing.assert_allclose(obj.center_m[:2], [2.0, -1.0], atol=GRID.cell_m / 2)
+
+
+def test_yaw_follows_the_velocity_direction():
+    """An object driving towards -x gets yaw ~pi, not the long side's other direction."""
+    velocity, prob = _frame([(_rect_mask(0.0, 3.0, 4.0, 1.8), (-6.0, 0.0))])
+    (obj,) = extract_objects(velocity, prob, GRID, None)
+    assert np.cos(obj.yaw_rad) == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_box_height_comes_from_the_highest_point_inside():
+    """Top = the highest point inside the box, bottom = the lowest; a taller point outside is ignored."""
+    velocity, prob = _frame([(_rect_mask(0.0, 0.0, 4.0, 2.0), (3.0, 0.0))])
+    xyz = np.array([
+        [0.5, 0.2, -1.7],  # ground under the car
+        [1.0, -0.5, -0.3],
+        [-1.2, 0.4, 0.1],  # roof: the highest point inside
+        [2.6, 0.0, 1.5],  # a pole 0.6 m in front of the box: outside
+        [0.0, 0.0, 5.0],  # above the grid's z range (a bridge): not something the model saw
+    ])
+    (obj,) = extract_objects(velocity, prob, GRID, xyz)
+    assert obj.center_m[2] + obj.size_m[2] / 2 == pytest.approx(0.1)
+    assert obj.center_m[2] - obj.size_m[2] / 2 == pytest.approx(-1.7)
+
+
+def test_default_height_without_points():
+    """Without LiDAR points the box gets the configured default height and bottom."""
+    cfg = ObjectConfig(default_height_m=1.6, default_bottom_z_m=-1.9)
+    velocity, prob = _frame([(_rect_mask(0.0, 0.0, 4.0, 2.0), (3.0, 0.0))])
+    (obj,) = extract_objects(velocity, prob, GRID, None, cfg)
+    assert obj.size_m[2] == pytest.approx(1.6)
+    assert obj.center_m[2] == pytest.approx(-1.9 + 0.8)
+
+
+def test_empty_input_gives_no_objects():
+    """No dynamic cell (or only sub-threshold probabilities) -> []."""
+    velocity = np.zeros((2, *GRID.shape), np.float32)
+    assert extract_objects(velocity, np.zeros(GRID.shape), GRID, None) == []
+    assert extract_objects(velocity + 3.0, np.full(GRID.shape, 0.3), GRID, np.zeros((0, 3))) == []
+
+
+def test_slow_and_small_clusters_are_dropped():
+    """A cluster slower than min_speed_mps, or smaller than min_cells, is not an object."""
+    slow = _rect_mask(-4.0, 0.0, 2.0, 2.0)
+    tiny = np.zeros(GRID.shape, bool)
+    tiny[80, 80:82] = True  # two cells
+    velocity, prob = _frame([(slow, (0.2, 0.1)), (tiny, (5.0, 0.0))])
+    assert extract_objects(velocity, prob, GRID, None) == []
+
+
+def test_single_cell_cluster_gets_a_cell_sized_box():
+    """A lone dynamic cell (when min_cells allows it) is a box of one cell."""
+    mask = np.zeros(GRID.shape, bool)
+    mask[50, 60] = True
+    velocity, prob = _frame([(mask, (2.0, 0.0))])
+    cfg = ObjectConfig(min_cells=1, dbscan_min_samples=1)
+    (obj,) = extract_objects(velocity, prob, GRID, None, cfg)
+    np.testing.assert_allclose(obj.size_m[:2], [GRID.cell_m, GRID.cell_m])
+    np.testing.assert_allclose(obj.center_m[:2], cell_centers(GRID)[50, 60])
+
+
+def test_collinear_cells_get_a_one_cell_wide_box():
+    """A straight line of cells (Qhull cannot hull it) is a box one cell wide along the line."""
+    mask = np.zeros(GRID.shape, bool)
+    idx = np.arange(10)
+    mask[30 + idx, 30 + idx] = True  # a diagonal line of 10 cells
+    velocity, prob = _frame([(mask, (1.0, 1.0))])
+    cfg = ObjectConfig(min_cells=2, dbscan_min_samples=2)
+    (obj,) = extract_objects(velocity, prob, GRID, None, cfg)
+    assert obj.yaw_rad == pytest.approx(np.pi / 4)
+    np.testing.assert_allclose(obj.size_m[:2], [9 * np.sqrt(2) * GRID.cell_m + GRID.cell_m, GRID.cell_m])
+
+
+def test_min_area_rect_of_exact_rectangle_corners():
+    """The minimum-area rectangle of a rotated rectangle's corners and inner points is that rectangle."""
+    rng = np.random.default_rng(0)
+    yaw = 1.1
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.concatenate([[[2, 0.5], [2, -0.5], [-2, 0.5], [-2, -0.5]],
+                            rng.uniform([-2, -0.5], [2, 0.5], (50, 2))])
+    xy = local @ np.array([[c, s], [-s, c]]) + [3.0, -1.0]
+    centre, size, got_yaw = min_area_rect(xy)
+    np.testing.assert_allclose(centre, [3.0, -1.0], atol=1e-9)
+    np.testing.assert_allclose(size, [4.0, 1.0], atol=1e-9)
+    assert got_yaw == pytest.approx(yaw)
+
+
+def test_mismatched_shapes_are_rejected():
+    """A velocity grid that does not match the GridConfig raises a ConfigError naming both shapes."""
+    with pytest.raises(ConfigError, match=r"\(2, 100, 100\).*\(2, 50, 50\)"):
+        extract_objects(np.zeros((2, 50, 50)), np.zeros((50, 50)), GRID, None)

@@ -1,0 +1,32 @@
+"""What an importer wrote: the `ImportSummary` every importer returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["LIDAR_TOPIC", "TF_TOPIC", "TF_STATIC_TOPIC", "ImportSummary"]
+
+# Topic names shared by every importer, so a downstream tool needs no per-dataset options.
+LIDAR_TOPIC = "/lidar/points"
+TF_TOPIC = "/tf"
+TF_STATIC_TOPIC = "/tf_static"
+
+
+@dataclass(frozen=True)
+class ImportSummary:
+    """One imported log. Times are integer ns in the log's clock."""
+
+    path: Path
+    dataset: str
+    sweeps: int
+    points: int  # total over all sweeps
+    pose_messages: int
+    start_ns: int
+    end_ns: int
+    topics: tuple[str, ...]
+    notes: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9

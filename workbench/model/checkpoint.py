@@ -1,0 +1,143 @@
+"""AMDNet checkpoints: safetensors (never pickles) with the model config inside; strict loading."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from workbench.errors import CheckpointError, ConfigError
+from workbench.model.amdnet import AMDNet
+from workbench.model.config import ModelConfig
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_extra_tensors",
+    "checkpoint_sha256",
+    "default_weights_path",
+    "load_default_model",
+]
+
+CHECKPOINT_FORMAT = "amdnet-safetensors/1"
+_CONFIG_KEY = "model_config"
+_FORMAT_KEY = "format"
+_EXTRA_PREFIX = "extra/"  # extra tensors (e.g. optimiser moments) live beside the weights
+
+
+def save_checkpoint(path: str | Path, model: AMDNet, *, metadata: dict[str, str] | None = None,
+                    extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write the model's weights and config (JSON in the safetensors metadata) to `path`.
+
+    `metadata` strings are stored beside the config (keys `model_config` and `format` are
+    reserved); `extra_tensors` are stored under `extra/<name>` and read back by
+    `load_extra_tensors`. Written to a temporary file and renamed, so a crash leaves no half file.
+    """
+    path = Path(path)
+    meta = dict(metadata or {})
+    reserved = {_CONFIG_KEY, _FORMAT_KEY} & set(meta)
+    if reserved:
+        raise ConfigError(f"metadata keys {sorted(reserved)} are reserved by the checkpoint format")
+    bad = [k for k, v in meta.items() if not (isinstance(k, str) and isinstance(v, str))]
+    if bad:
+        raise ConfigError(f"metadata must map str to str; bad entries for keys {bad}")
+    meta[_CONFIG_KEY] = json.dumps(model.config.to_dict(), sort_keys=True)
+    meta[_FORMAT_KEY] = CHECKPOINT_FORMAT
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    for name, t in (extra_tensors or {}).items():
+        tensors[_EXTRA_PREFIX + name] = t.detach().cpu().contiguous()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    _canonicalise_header(tmp)
+    tmp.replace(path)
+    return path
+
+
+def _canonicalise_header(path: Path) -> None:
+    """Rewrite the safetensors JSON header with sorted keys: safetensors writes its metadata map in
+    hash order, so without this the same weights would give files with different sha256."""
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n))
+        data = f.read()
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header with spaces to 8-byte alignment
+    with open(path, "wb") as f:
+        f.write(len(text).to_bytes(8, "little") + text + data)
+
+
+def _read(path: Path, device: str) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        with safe_open(str(path), framework="pt", device=str(device)) as f:
+            meta = dict(f.metadata() or {})
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors checkpoint: {e}") from e
+    return meta, tensors
+
+
+def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[AMDNet, dict[str, str]]:
+    """Rebuild the AMDNet stored in `path` (in eval mode) and return it with its metadata.
+
+    Strict: any missing, unexpected or shape-mismatched key raises CheckpointError naming them.
+    The returned metadata holds the user metadata plus `model_config` (JSON) and `format`.
+    """
+    path = Path(path)
+    meta, tensors = _read(path, "cpu")
+    if _CONFIG_KEY not in meta:
+        raise CheckpointError(f"{path} has no '{_CONFIG_KEY}' metadata: not an AMDNet checkpoint")
+    try:
+        config = ModelConfig.from_dict(json.loads(meta[_CONFIG_KEY]))
+    except (json.JSONDecodeError, ConfigError, TypeError) as e:
+        raise CheckpointError(f"{path}: invalid model config: {e}") from e
+    model = AMDNet(config)
+    weights = {k: v for k, v in tensors.items() if not k.startswith(_EXTRA_PREFIX)}
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    mismatched = sorted(f"{k}: checkpoint {tuple(weights[k].shape)} vs model {tuple(v.shape)}"
+                        for k, v in expected.items() if k in weights and weights[k].shape != v.shape)
+    if missing or unexpected or mismatched:
+        parts = [f"{name} keys {keys}" for name, keys in
+                 (("missing", missing), ("unexpected", unexpected), ("shape-mismatched", mismatched)) if keys]
+        raise CheckpointError(f"{path} does not match AMDNet({config.variant.value}): " + "; ".join(parts))
+    model.load_state_dict(weights, strict=True)
+    return model.to(device).eval(), meta
+
+
+def load_extra_tensors(path: str | Path, *, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """The `extra_tensors` given to `save_checkpoint`, by their names."""
+    _, tensors = _read(Path(path), str(device))
+    n = len(_EXTRA_PREFIX)
+    return {k[n:]: v for k, v in tensors.items() if k.startswith(_EXTRA_PREFIX)}
+
+
+def checkpoint_sha256(path: str | Path) -> str:
+    """Hex sha256 of the checkpoint file (recorded in annotated logs' metadata)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def default_weights_path() -> Path:
+    """The shipped AMDNet-RNN weights: `workbench/weights/amdnet_rnn.safetensors`."""
+    return Path(__file__).resolve().parents[1] / "weights" / "amdnet_rnn.safetensors"
+
+
+def load_default_model(device: str | torch.device = "cpu") -> tuple[AMDNet, dict[str, str]]:
+    """Load the shipped weights; CheckpointError with what to do when they are not installed."""
+    path = default_weights_path()
+    if not path.is_file():
+        raise CheckpointError(f"default weights not found at {path}; train them with `workbench train` "
+                              "or pass --weights PATH")
+    return load_checkpoint(path, device=device)

@@ -1,0 +1,169 @@
+"""Streaming inference: one sweep at a time, keeping AMDNet's state between sweeps."""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from workbench.errors import InputError, PoseError
+from workbench.grid import GridConfig, curr_from_prev
+from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
+from workbench.model.config import Variant
+from workbench.model.egomotion import warp
+
+__all__ = ["MotionStream", "ResetReason", "StepResult"]
+
+
+class ResetReason(str, enum.Enum):
+    TIME_GAP = "time_gap"  # more than max_gap_ns since the previous sweep
+    TIME_NOT_INCREASING = "time_not_increasing"  # t_ns went backwards or repeated
+    NO_POSE = "no_pose"  # odometry variants: this sweep has no pose
+
+
+class StepResult(NamedTuple):
+    """The grids of one sweep in its sensor frame (`workbench.grid` axes).
+
+    `velocity` (2, H, W) float32 m/s, masked by the binarised segmentation; `dynamic_prob` (H, W)
+    float32 in [0, 1]; `reset` True when a reset rule fired at this sweep (it was processed from a
+    fresh state), `reset_reason` which one; `num_dropped` input rows dropped as non-finite.
+    """
+
+    velocity: np.ndarray
+    dynamic_prob: np.ndarray
+    reset: bool
+    reset_reason: ResetReason | None
+    num_dropped: int
+
+
+class MotionStream:
+    """Feed sweeps one by one; the model's state is kept between them.
+
+    Per variant: RNN / NO_ODO keep the hidden state H_{i-1}, so a sweep costs one VFE pass, one cell
+    step and one backbone pass. CONV3D keeps the BEV features of the last `num_sweeps` sweeps and
+    warps them into the current frame at each step. PCT keeps the last `num_sweeps` raw clouds and
+    re-runs the VFE on all of them, moved into the current frame, at each step.
+
+    Reset rule: the state is dropped before a sweep when the gap since the previous sweep exceeds
+    `max_gap_ns`, when time goes backwards or repeats, or (odometry variants: RNN, CONV3D, PCT)
+    when the sweep's pose is None. A sweep without a pose is processed from a fresh state and its
+    state is not kept (it cannot be warped into the next frame). NO_ODO ignores poses.
+    `points` rows with a NaN or inf are dropped and counted; `grid` defaults to the model's.
+    """
+
+    def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
+                 max_gap_ns: int = 300_000_000):
+        self.model = model.to(device).eval()
+        self.config = model.config
+        self.device = torch.device(device)
+        self.grid = grid if grid is not None else self.config.grid
+        self.config.check_grid(self.grid)
+        if max_gap_ns <= 0:
+            raise InputError(f"max_gap_ns must be > 0, got {max_gap_ns}")
+        self.max_gap_ns = int(max_gap_ns)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state (the next sweep starts a new sequence)."""
+        self._hidden: torch.Tensor | None = None
+        self._history: deque = deque(maxlen=self.config.num_sweeps)  # (features or cloud, pose)
+        self._last_pose: np.ndarray | None = None
+        self._last_t_ns: int | None = None
+
+    @torch.inference_mode()
+    def step(self, points: np.ndarray, world_from_sensor: np.ndarray | None, t_ns: int) -> StepResult:
+        """`points` (N, C) float in `config.point_features` order (sensor frame, raw intensity);
+        `world_from_sensor` (4, 4) pose of this sweep or None; `t_ns` its time in integer ns."""
+        pts, dropped = self._check_points(points)
+        pose = self._check_pose(world_from_sensor)
+        if not isinstance(t_ns, (int, np.integer)) or isinstance(t_ns, bool):
+            raise InputError(f"t_ns must be an integer (ns), got {type(t_ns).__name__}")
+        t_ns = int(t_ns)
+        use_odo = self.config.variant.uses_odometry
+        reason = self._reset_reason(pose if use_odo else np.eye(4), t_ns)
+        if reason is not None:
+            self.reset()
+        self._last_t_ns = t_ns
+        out = self._run(torch.from_numpy(pts).to(self.device), pose if use_odo else None)
+        if use_odo and pose is None:
+            self._hidden, self._last_pose = None, None
+            self._history.clear()
+        else:
+            self._last_pose = pose
+        masked = out.masked_velocity(self.config.seg_threshold)
+        return StepResult(
+            velocity=masked[0].float().cpu().numpy(),
+            dynamic_prob=out.dynamic_prob()[0, 0].float().cpu().numpy(),
+            reset=reason is not None, reset_reason=reason, num_dropped=dropped)
+
+    # ---- internals ----------------------------------------------------------------------------
+    def _reset_reason(self, pose: np.ndarray | None, t_ns: int) -> ResetReason | None:
+        if pose is None:
+            return ResetReason.NO_POSE
+        if self._last_t_ns is None:
+            return None
+        if t_ns <= self._last_t_ns:
+            return ResetReason.TIME_NOT_INCREASING
+        if t_ns - self._last_t_ns > self.max_gap_ns:
+            return ResetReason.TIME_GAP
+        return None
+
+    def _run(self, pts: torch.Tensor, pose: np.ndarray | None) -> AMDNetOutput:
+        model, grid, variant = self.model, self.grid, self.config.variant
+        if variant is Variant.PCT:
+            return self._run_pct(pts, pose)
+        zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
+        x = model.encode(model.voxelize(pts, zeros, grid, 1), 1, grid)  # (1, C, H, W)
+        if variant.is_recurrent:
+            cfp = None
+            if self._hidden is not None and variant is Variant.RNN:
+                cfp = self._curr_from(self._last_pose, pose)
+            self._hidden = model.cell_step(x, self._hidden, cfp, grid)
+            return model.decode(self._hidden)
+        # CONV3D: warp the cached maps of earlier sweeps into this frame.
+        frames = [warp(f, self._curr_from(p, pose), grid) for f, p in self._history]
+        self._history.append((x, pose))
+        return model.decode(model.fuse(frames + [x]))
+
+    def _run_pct(self, pts: torch.Tensor, pose: np.ndarray | None) -> AMDNetOutput:
+        model, grid = self.model, self.grid
+        self._history.append((pts, pose))
+        earlier = list(self._history)[:-1]
+        clouds = [transform_points(c, self._zeros(c), self._curr_from(p, pose)) for c, p in earlier] + [pts]
+        frame = torch.cat([torch.full((c.shape[0],), t, dtype=torch.int64, device=self.device)
+                           for t, c in enumerate(clouds)])
+        n = len(clouds)
+        x = model.encode(model.voxelize(torch.cat(clouds), frame, grid, n), n, grid)  # (n, C, H, W)
+        return model.decode(model.fuse(list(x.split(1, dim=0))))
+
+    def _zeros(self, cloud: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(cloud.shape[0], dtype=torch.int64, device=self.device)
+
+    def _curr_from(self, world_from_prev: np.ndarray, world_from_curr: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(curr_from_prev(world_from_prev, world_from_curr)[None]).to(self.device)  # (1, 4, 4)
+
+    def _check_points(self, points) -> tuple[np.ndarray, int]:
+        C = self.config.num_point_features
+        if not isinstance(points, np.ndarray) or points.ndim != 2 or points.shape[1] != C:
+            got = f"{type(points).__name__} {getattr(points, 'shape', '')}"
+            raise InputError(f"points must be an (N, {C}) array with columns {self.config.point_features}, got {got}")
+        if not np.issubdtype(points.dtype, np.floating):
+            raise InputError(f"points must be float32 (or another float dtype), got {points.dtype}")
+        finite = np.isfinite(points).all(axis=1)
+        dropped = int(points.shape[0] - finite.sum())
+        pts = points[finite] if dropped else points
+        return np.ascontiguousarray(pts, dtype=np.float32), dropped
+
+    @staticmethod
+    def _check_pose(pose) -> np.ndarray | None:
+        if pose is None:
+            return None
+        pose = np.asarray(pose)
+        if pose.shape != (4, 4):
+            raise InputError(f"world_from_sensor must be a (4, 4) matrix or None, got shape {pose.shape}")
+        if not np.isfinite(pose).all():
+            raise PoseError("world_from_sensor has non-finite entries; pass None for a missing pose")
+        return pose.astype(np.float64)

@@ -1,0 +1,301 @@
+"""The static world: a grid city with gentle terrain, kerbs and street furniture.
+
+Layout: roads run along x = i P and y = j P (P = `block_pitch_m`), `road_half_width_m` either
+side of the centre line (right-hand traffic, lanes at 1.75 and 5.25 m, a parking strip at
+8 m). Between roads, square blocks are raised by `kerb_height_m`: sidewalk, trees, poles and
+furniture along the kerb, then buildings, walls and hedges set back from it. Parked cars stand
+in the parking strips; they are objects (instance ids, class `parked_car`, zero velocity).
+
+The ground height is `base(x, y)` (a planar grade plus a long-wave undulation) on roads and
+`base + kerb` inside blocks. Its ray intersection is analytic per surface plus Newton steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.sim.config import WorldConfig
+from workbench.sim.paths import Path, path_from_corners
+from workbench.sim.raycast import BOX, CYLINDER, ELLIPSOID, Prims
+from workbench.sim.shapes import Shape, make_shape
+
+__all__ = ["Ground", "StaticObject", "World", "build_world", "drive_route", "pose_rows",
+           "LANE_OFFSETS_M", "PARKING_OFFSET_M"]
+
+LANE_OFFSETS_M = (1.75, 5.25)
+PARKING_OFFSET_M = 8.0
+ROAD, SIDEWALK, KERB = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class Ground:
+    grade: tuple[float, float]
+    amp_m: float
+    wavenumber: tuple[float, float]
+    phase: tuple[float, float]
+    pitch_m: float
+    road_half_m: float
+    kerb_m: float
+
+    def base(self, x, y):
+        (gx, gy), (kx, ky), (px, py) = self.grade, self.wavenumber, self.phase
+        return gx * x + gy * y + self.amp_m * np.sin(kx * x + px) * np.sin(ky * y + py)
+
+    def base_and_gradient(self, x, y):
+        """Height and its gradient (gx, gy) at once, sharing the trigonometry."""
+        (gx, gy), (kx, ky), (px, py) = self.grade, self.wavenumber, self.phase
+        ax, ay = kx * x + px, ky * y + py
+        sx, sy, cx, cy = np.sin(ax), np.sin(ay), np.cos(ax), np.cos(ay)
+        return (gx * x + gy * y + self.amp_m * sx * sy, gx + self.amp_m * kx * cx * sy,
+                gy + self.amp_m * ky * sx * cy)
+
+    def gradient(self, x, y):
+        return self.base_and_gradient(x, y)[1:]
+
+    def in_block(self, x, y):
+        fx, fy = np.mod(x, self.pitch_m), np.mod(y, self.pitch_m)
+        w, top = self.road_half_m, self.pitch_m - self.road_half_m
+        return (fx > w) & (fx < top) & (fy > w) & (fy < top)
+
+    def height(self, x, y):
+        return self.base(x, y) + self.kerb_m * self.in_block(x, y)
+
+    def _surface(self, o, d, t, offset, iters=2):
+        """Range to `base + offset` by Newton steps from `t` (descending rays)."""
+        for _ in range(iters):
+            h, gx, gy = self.base_and_gradient(o[:, 0] + t * d[:, 0], o[:, 1] + t * d[:, 1])
+            f = o[:, 2] + t * d[:, 2] - h - offset
+            fp = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
+            t = t - f / np.minimum(fp, -1e-6)
+        return t
+
+    def intersect(self, o: np.ndarray, d: np.ndarray, max_range_m: float):
+        """Range (N,), normal (N, 3) and surface code (N,) of rays o + t d (N, 3) on the ground.
+
+        Misses (rays that do not descend onto the ground within ~`max_range_m`) get inf.
+        """
+        gx, gy = self.grade
+        fp0 = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_plane = (gx * o[:, 0] + gy * o[:, 1] - o[:, 2]) / fp0
+        # Only rays that reach the mean plane well within range can hit the ground in range.
+        idx = np.flatnonzero((fp0 < -1e-4) & (t_plane > 0) & (t_plane < 2.5 * max_range_m))
+        t = np.full(len(d), np.inf)
+        n = np.zeros((len(d), 3))
+        n[:, 2] = 1.0
+        surface = np.zeros(len(d), np.int8)
+        t[idx], n[idx], surface[idx] = self._intersect(o[idx], d[idx])
+        return t, n, surface
+
+    def _intersect(self, o: np.ndarray, d: np.ndarray):
+        gx, gy = self.grade
+        fp0 = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
+        down = fp0 < -1e-4
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0 = np.where(down, (gx * o[:, 0] + gy * o[:, 1] - o[:, 2]) / fp0, np.inf)
+        t0 = np.where(down & (t0 > 0), t0, 1e4)
+        t_road = self._surface(o, d, t0, 0.0)
+        t_walk = self._surface(o, d, t_road, self.kerb_m, iters=1)
+        p_walk = o + t_walk[:, None] * d
+        p_road = o + t_road[:, None] * d
+        on_walk = self.in_block(p_walk[:, 0], p_walk[:, 1])
+        road_in_block = self.in_block(p_road[:, 0], p_road[:, 1])
+        kerb = ~on_walk & road_in_block
+        # Kerb face: where the ray enters the block rectangle between the two surfaces.
+        bx = np.floor(p_road[:, 0] / self.pitch_m) * self.pitch_m
+        by = np.floor(p_road[:, 1] / self.pitch_m) * self.pitch_m
+        w = self.road_half_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx1, tx2 = (bx + w - o[:, 0]) / d[:, 0], (bx + self.pitch_m - w - o[:, 0]) / d[:, 0]
+            ty1, ty2 = (by + w - o[:, 1]) / d[:, 1], (by + self.pitch_m - w - o[:, 1]) / d[:, 1]
+        enter_x, enter_y = np.minimum(tx1, tx2), np.minimum(ty1, ty2)
+        t_kerb = np.clip(np.maximum(enter_x, enter_y), t_walk, t_road)
+        t = np.where(on_walk, t_walk, np.where(kerb, t_kerb, t_road))
+        t = np.where(down & (t > 0), t, np.inf)
+        surface = np.where(on_walk, SIDEWALK, np.where(kerb, KERB, ROAD)).astype(np.int8)
+        # Normals from the terrain slope at the road point (the sidewalk is parallel to it).
+        _, ggx, ggy = self.base_and_gradient(p_road[:, 0], p_road[:, 1])
+        n = np.stack([-ggx, -ggy, np.ones(len(t))], axis=1)
+        face_x = enter_x >= enter_y
+        n_kerb = np.zeros_like(n)
+        n_kerb[:, 0] = np.where(face_x, -np.sign(d[:, 0]), 0.0)
+        n_kerb[:, 1] = np.where(face_x, 0.0, -np.sign(d[:, 1]))
+        n = np.where(kerb[:, None], n_kerb, n)
+        return t, n / np.linalg.norm(n, axis=1, keepdims=True), surface
+
+    def marking(self, x, y):
+        """True on painted lines: a centre line and dashed lane dividers, not in junctions."""
+        P, w = self.pitch_m, self.road_half_m
+        lx, ly = x - np.round(x / P) * P, y - np.round(y / P) * P
+        on_x_road, on_y_road = (np.abs(ly) < w) & (np.abs(lx) > w), (np.abs(lx) < w) & (np.abs(ly) > w)
+        dash_x, dash_y = np.mod(x, 9.0) < 3.0, np.mod(y, 9.0) < 3.0
+        line_x = (np.abs(ly) < 0.08) | ((np.abs(np.abs(ly) - 3.5) < 0.07) & dash_x)
+        line_y = (np.abs(lx) < 0.08) | ((np.abs(np.abs(lx) - 3.5) < 0.07) & dash_y)
+        return (on_x_road & line_x) | (on_y_road & line_y)
+
+
+@dataclass(frozen=True)
+class StaticObject:
+    """A labelled object that does not move (a parked car)."""
+
+    shape: Shape
+    x_m: float
+    y_m: float
+    z_m: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class World:
+    ground: Ground
+    static: Prims  # background structure and parked cars (owner = index into `objects`)
+    objects: list[StaticObject]
+
+
+_DIRS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+
+
+def _right(u):
+    return np.array([u[1], -u[0]])
+
+
+def drive_route(rng: np.random.Generator, node_ij: tuple[int, int], dir_index: int,
+                back_m: float, length_m: float, turn_prob: float, lane_offset_m: float,
+                cfg: WorldConfig) -> Path:
+    """A lane-following route through the road grid, starting `back_m` before a junction."""
+    P, w = cfg.block_pitch_m, cfg.road_half_width_m
+    node = np.array(node_ij, np.float64) * P
+    u = _DIRS[dir_index % 4]
+    corners = [node - back_m * u + lane_offset_m * _right(u)]
+    radii = [0.0]
+    travelled = back_m
+    while travelled < length_m + P:
+        choice = rng.random()
+        if choice < turn_prob and travelled > 15.0:
+            left = choice < turn_prob / 2
+            dir_index = (dir_index + (1 if left else -1)) % 4
+            u_out = _DIRS[dir_index]
+            corners.append(node + lane_offset_m * (_right(u) + _right(u_out)))
+            radii.append(min(10.0, w + lane_offset_m - 0.5) if left
+                         else min(6.0, w - lane_offset_m - 0.3))
+            u = u_out
+        node = node + P * u
+        travelled += P
+    corners.append(node + lane_offset_m * _right(u))
+    radii.append(0.0)
+    return path_from_corners(np.array(corners), np.array(radii))
+
+
+def pose_rows(local: np.ndarray, x, y, z, yaw, owner: int, porous: bool) -> list[tuple]:
+    """Rows for `Prims.from_rows` of a shape's local primitives posed at (x, y, z, yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rows = []
+    for kind, lx, ly, lz, hx, hy, hz, lyaw, refl in local:
+        rows.append((kind, x + c * lx - s * ly, y + s * lx + c * ly, z + lz, hx, hy, hz,
+                     yaw + lyaw, refl, owner, porous))
+    return rows
+
+
+def _edges(x0, y0, x1, y1):
+    """(origin, along, inward) of the four kerbs of a block; inward = left of along."""
+    return [((x0, y0), (1, 0)), ((x1, y1), (-1, 0)), ((x0, y1), (0, -1)), ((x1, y0), (0, 1))]
+
+
+def _frontage(rng, cfg: WorldConfig, ground: Ground, o, a, length, rows, objects):
+    a = np.asarray(a, np.float64)
+    o = np.asarray(o, np.float64)
+    n = np.array([-a[1], a[0]])
+    yaw = float(np.arctan2(a[1], a[0]))
+    sw = cfg.sidewalk_width_m
+
+    def at(u, w):
+        p = o + u * a + w * n
+        return p[0], p[1], float(ground.height(p[0], p[1]))
+
+    def add(kind, u, w, z_bottom_off, hx, hy, hz, yaw_, refl, porous=False, owner=-1):
+        x, y, zg = at(u, w)
+        rows.append((kind, x, y, zg + z_bottom_off + hz, hx, hy, hz, yaw_, refl, owner, porous))
+
+    u = rng.uniform(0, 5)
+    while u < length - 8:  # building frontage
+        slot = rng.uniform(10, 35)
+        slot = min(slot, length - u)
+        depth, setback = rng.uniform(8, 25), rng.uniform(0.5, 5)
+        r = rng.random()
+        if r < cfg.building_prob:
+            height = rng.uniform(4, 12) if rng.random() < 0.6 else rng.uniform(12, 35)
+            add(BOX, u + slot / 2, sw + setback + depth / 2, -1.0, slot / 2, depth / 2,
+                (height + 1.0) / 2, yaw, rng.uniform(0.15, 0.6))
+        elif r < cfg.building_prob + 0.1:
+            add(BOX, u + slot / 2, sw + 0.3, -0.2, slot / 2, 0.12, rng.uniform(0.6, 1.3), yaw,
+                rng.uniform(0.2, 0.5))  # wall or fence
+        elif r < cfg.building_prob + 0.2:
+            add(ELLIPSOID, u + slot / 2, sw + 0.8, 0.0, slot / 2, 0.7, rng.uniform(0.5, 1.0),
+                yaw, rng.uniform(0.3, 0.5), porous=True)  # hedge
+        u += slot + rng.uniform(1, 8)
+    for u in np.arange(6.0, length - 6.0, cfg.tree_spacing_m):  # street trees
+        if rng.random() < 0.35:
+            continue
+        u = u + rng.uniform(-2, 2)
+        trunk = rng.uniform(2.0, 3.5)
+        r = rng.uniform(0.12, 0.25)
+        add(CYLINDER, u, 1.5, -0.1, r, r, (trunk + 0.1) / 2, 0.0, 0.3)
+        ch, cw = rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0)
+        add(ELLIPSOID, u, 1.5, trunk - 0.3 * ch, cw, cw * rng.uniform(0.8, 1.0), ch, yaw,
+            rng.uniform(0.3, 0.5), porous=True)
+    for u in np.arange(5.0, length - 3.0, cfg.pole_spacing_m):  # street lights
+        h = rng.uniform(6, 9)
+        add(CYLINDER, u, 0.5, -0.1, 0.1, 0.1, (h + 0.1) / 2, 0.0, 0.5)
+        add(BOX, u, -0.75, h - 0.15, 0.06, 1.25, 0.08, yaw, 0.5)
+    for _ in range(rng.poisson(cfg.furniture_per_100m * length / 100)):
+        u, w, kind = rng.uniform(8, length - 8), rng.uniform(0.8, 3.5), rng.integers(0, 6)
+        if kind == 0:  # bin
+            add(CYLINDER, u, w, 0.0, 0.3, 0.3, 0.5, 0.0, 0.3)
+        elif kind == 1:  # bench
+            add(BOX, u, w, 0.0, 0.9, 0.25, 0.4, yaw, 0.35)
+        elif kind == 2:  # bollard
+            add(CYLINDER, u, 0.4, 0.0, 0.1, 0.1, 0.45, 0.0, 0.6)
+        elif kind == 3:  # sign: post + retro-reflective plate
+            add(CYLINDER, u, 0.4, 0.0, 0.04, 0.04, 1.2, 0.0, 0.5)
+            add(BOX, u, 0.4, 2.4, 0.03, 0.35, 0.35, yaw + np.pi / 2, 0.95)
+        elif kind == 4:  # bus shelter
+            add(BOX, u, 2.5, 0.0, 2.0, 0.75, 1.25, yaw, 0.25)
+        else:  # hydrant
+            add(CYLINDER, u, w, 0.0, 0.15, 0.15, 0.35, 0.0, 0.5)
+    for u in np.arange(14.0, length - 14.0, 6.5):  # parking strip
+        if rng.random() >= cfg.parked_car_prob:
+            continue
+        shape = make_shape("parked_car", rng)
+        x, y, _ = at(u, PARKING_OFFSET_M - cfg.road_half_width_m)
+        zg = float(ground.base(x, y))
+        car_yaw = yaw + np.pi + rng.normal(0, 0.03)
+        owner = len(objects)
+        objects.append(StaticObject(shape, float(x), float(y), zg, float(car_yaw)))
+        rows.extend(pose_rows(shape.local, x, y, zg, car_yaw, owner, False))
+
+
+def build_world(cfg: WorldConfig, rng: np.random.Generator, route_xy: np.ndarray) -> World:
+    """The ground and the static structure of every block within `area_margin_m` of the route."""
+    ground = Ground(
+        grade=tuple(rng.uniform(-cfg.max_slope, cfg.max_slope, 2) * 0.7),
+        amp_m=cfg.undulation_m, wavenumber=tuple(2 * np.pi / rng.uniform(150, 300, 2)),
+        phase=tuple(rng.uniform(0, 2 * np.pi, 2)), pitch_m=cfg.block_pitch_m,
+        road_half_m=cfg.road_half_width_m, kerb_m=cfg.kerb_height_m,
+    )
+    P, w, m = cfg.block_pitch_m, cfg.road_half_width_m, cfg.area_margin_m
+    lo = np.floor((route_xy.min(axis=0) - m) / P).astype(int)
+    hi = np.floor((route_xy.max(axis=0) + m) / P).astype(int)
+    rows: list[tuple] = []
+    objects: list[StaticObject] = []
+    for bi in range(lo[0], hi[0] + 1):
+        for bj in range(lo[1], hi[1] + 1):
+            x0, y0, x1, y1 = bi * P + w, bj * P + w, (bi + 1) * P - w, (bj + 1) * P - w
+            cx = np.clip(route_xy[:, 0], x0, x1)
+            cy = np.clip(route_xy[:, 1], y0, y1)
+            if np.min(np.hypot(route_xy[:, 0] - cx, route_xy[:, 1] - cy)) > m:
+                continue
+            for o, a in _edges(x0, y0, x1, y1):
+                _frontage(rng, cfg, ground, o, a, P - 2 * w, rows, objects)
+    return World(ground, Prims.from_rows(rows), objects)

@@ -1,0 +1,86 @@
+"""Whole-sequence augmentation (paper §1, "Training"): a random rotation about z and a random
+scale, applied consistently to the points, poses, boxes and velocities of all T sweeps.
+
+Convention: the augmentation is the similarity `M = [s R_z(theta) | 0]` applied to every local
+(sensor) frame: `p' = M p`. For the poses to stay consistent the world is scaled by the same s
+(`S = diag(s, s, s, 1)`): `world_from_sensor' = S @ world_from_sensor @ M^-1`, which is still
+rigid (rotation `R_t R^T`, translation `s t_t`) and gives `curr_from_prev' = M curr_from_prev M^-1`,
+so static points of sweep t-1 mapped by the new `curr_from_prev` land on the new sweep t points.
+Velocities scale and rotate with the points (`v' = s R v`, time is not scaled); box centres
+`c' = M c`, sizes `s * size`, yaws `yaw + theta`; yaw rates are unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from workbench.labels import LabelBoxes
+
+__all__ = ["SequenceSample", "augment_sequence", "random_augmentation", "similarity"]
+
+
+@dataclass(frozen=True)
+class SequenceSample:
+    """T consecutive sweeps ending at the labelled one.
+
+    points: T arrays (N_t, C) float32 in each sweep's sensor frame (x, y, z first);
+    world_from_sensor (T, 4, 4) float64; boxes: the last sweep's label boxes (its sensor frame);
+    ignore_points (N_last,) bool or None: last-sweep points of movers no label covers.
+    """
+
+    points: tuple[np.ndarray, ...]
+    world_from_sensor: np.ndarray
+    boxes: LabelBoxes
+    ignore_points: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        T = len(self.points)
+        assert self.world_from_sensor.shape == (T, 4, 4), (self.world_from_sensor.shape, T)
+        if self.ignore_points is not None:
+            assert self.ignore_points.shape == (self.points[-1].shape[0],)
+
+
+def similarity(rotation_rad: float, scale: float) -> np.ndarray:
+    """(4, 4) float64 `M = [s R_z | 0]`."""
+    c, s = math.cos(rotation_rad), math.sin(rotation_rad)
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:3, :3] *= scale
+    return m
+
+
+def augment_sequence(sample: SequenceSample, rotation_rad: float, scale: float) -> SequenceSample:
+    """The sample seen through `M = [scale R_z(rotation_rad) | 0]` (see the module docstring)."""
+    m = similarity(rotation_rad, scale)
+    m_inv = similarity(-rotation_rad, 1.0 / scale)
+    world_scale = np.diag([scale, scale, scale, 1.0])
+    lin = m[:3, :3].astype(np.float32)
+
+    points = []
+    for p in sample.points:  # T sweeps, each vectorised
+        q = p.copy()
+        q[:, :3] = p[:, :3] @ lin.T
+        points.append(q)
+    poses = world_scale @ sample.world_from_sensor @ m_inv  # (T, 4, 4)
+
+    b = sample.boxes
+    r2 = m[:2, :2]  # s R in the plane
+    boxes = LabelBoxes(
+        center=b.center @ m[:3, :3].T,
+        size=b.size * scale,
+        yaw=b.yaw + rotation_rad,
+        velocity=b.velocity @ r2.T,
+        yaw_rate=b.yaw_rate.copy(),
+    )
+    return replace(sample, points=tuple(points), world_from_sensor=poses, boxes=boxes)
+
+
+def random_augmentation(rng: np.random.Generator, rotation_max_rad: float,
+                        scale_range: tuple[float, float]) -> tuple[float, float]:
+    """(rotation_rad, scale): rotation uniform in +-rotation_max_rad, scale uniform in range."""
+    theta = float(rng.uniform(-rotation_max_rad, rotation_max_rad))
+    scale = float(rng.uniform(*scale_range))
+    return theta, scale

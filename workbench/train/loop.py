@@ -1,0 +1,259 @@
+"""`train(config, logs, out_dir)`: AMDNet training as the paper describes it (DESIGN.md §1).
+
+Adam (lr 3e-4, weight decay 0.002) with step drops (StepLR), batches of 4 sequences of 5 sweeps
+on random BEV crops, random rotation and scaling of each whole sequence, loss
+`L_vel + 5 L_seg` (beta 100). Every step's sampling and torch seed come from (seed, step), so a
+resumed run draws exactly the batches the uninterrupted run would have drawn.
+
+Run folder: `train_config.json`, `loss.jsonl` (one record per step: step, loss, vel, seg, lr,
+time_s), `checkpoints/` + `latest.json` (see `workbench.train.state`), `final.safetensors`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from readers.groundtruth import LABELLED_CLASSES
+from workbench.errors import ConfigError, OutputExistsError
+from workbench.labels import DYNAMIC_THRESHOLD_MPS
+from workbench.train.augment import augment_sequence, random_augmentation
+from workbench.train.batch import Batch, choose_crop, make_batch
+from workbench.train.dataset import CacheSpec, LabelSource, LogCache, TrainingSet, cache_log
+from workbench.train.state import (latest_state, load_optimizer_state, prune_checkpoints,
+                                   save_train_state)
+
+__all__ = ["TrainConfig", "TrainResult", "train"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters (paper values where it gives them).
+
+    `lr_step_steps` / `lr_gamma`: StepLR drops (the paper drops every 70k of 400k steps; it does
+    not give the factor, 0.5 is ours). `grad_clip_norm` (0 = off) is ours too: a guard against
+    the large early gradients of the beta = 100 BCE. `fixed_batch` trains on the batch of step 0
+    at every step (overfitting one batch: a debugging and test mode).
+    `cache_dir`: where logs are preprocessed (default `<out_dir>/cache`).
+    """
+
+    steps: int = 400_000
+    batch_size: int = 4
+    num_sweeps: int = 5
+    crop_m: float = 32.0
+    lr: float = 3e-4
+    lr_step_steps: int = 70_000
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.002
+    alpha: float = 5.0
+    beta: float = 100.0
+    dynamic_threshold_mps: float = DYNAMIC_THRESHOLD_MPS
+    rotation_max_rad: float = math.pi
+    scale_min: float = 0.95
+    scale_max: float = 1.05
+    mover_crop_prob: float = 0.5
+    grad_clip_norm: float = 10.0
+    checkpoint_every_steps: int = 1000
+    keep_checkpoints: int = 3
+    seed: int = 0
+    device: str = "cpu"
+    label_source: LabelSource = LabelSource.GT
+    label_classes: tuple[str, ...] = LABELLED_CLASSES
+    ignore_unlabelled_movers: bool = True
+    fixed_batch: bool = False
+    cache_dir: str | None = None
+    num_threads: int = 0  # 0 = torch's default
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
+            raise ConfigError(f"need steps >= 0, batch_size >= 1, num_sweeps >= 1; got "
+                              f"{self.steps}, {self.batch_size}, {self.num_sweeps}")
+        if not self.crop_m > 0 or not 0 < self.scale_min <= self.scale_max:
+            raise ConfigError(f"need crop_m > 0 and 0 < scale_min <= scale_max; got {self.crop_m}, "
+                              f"{self.scale_min}, {self.scale_max}")
+        if self.checkpoint_every_steps < 1 or self.lr_step_steps < 1:
+            raise ConfigError("checkpoint_every_steps and lr_step_steps must be >= 1")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"device must be cpu, cuda or cuda:N, got {self.device!r}")
+        if not isinstance(self.label_source, LabelSource):
+            raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["label_source"] = self.label_source.value
+        d["label_classes"] = list(self.label_classes)
+        return d
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    steps: int  # the step counter at the end (total, across resumes)
+    final_checkpoint: Path
+    loss_log: Path
+    last_loss: float
+    seconds: float  # wall time of this call's steps
+    seconds_per_step: float
+    resumed_from: int = 0
+    history: list[dict] = field(default_factory=list, repr=False)  # this call's loss records
+
+
+def _batch(data: TrainingSet, grid, config: TrainConfig, step: int) -> Batch:
+    rng = np.random.default_rng([config.seed, 0 if config.fixed_batch else step])
+    samples = [augment_sequence(s, *random_augmentation(rng, config.rotation_max_rad,
+                                                         (config.scale_min, config.scale_max)))
+               for s in data.sample(rng, config.batch_size)]
+    crop = choose_crop(rng, grid, config.crop_m, samples, mover_prob=config.mover_crop_prob,
+                       dynamic_threshold_mps=config.dynamic_threshold_mps)
+    return make_batch(samples, crop, dynamic_threshold_mps=config.dynamic_threshold_mps)
+
+
+def _load_data(config: TrainConfig, model_config, logs: list[Path], out_dir: Path) -> TrainingSet:
+    g = model_config.grid
+    reach = math.hypot(max(abs(g.x_min_m), abs(g.x_max_m)), max(abs(g.y_min_m), abs(g.y_max_m)))
+    spec = CacheSpec(
+        point_features=tuple(model_config.point_features), label_source=config.label_source,
+        label_classes=tuple(config.label_classes),
+        # Rotation moves points from the grid's corners into it; scaling moves them in further.
+        max_radius_m=reach / config.scale_min + g.cell_m,
+        z_min_m=g.z_min_m / config.scale_min - 0.5, z_max_m=g.z_max_m / config.scale_min + 0.5,
+        ignore_unlabelled_movers=config.ignore_unlabelled_movers,
+        mover_threshold_mps=config.dynamic_threshold_mps,
+    )
+    cache_dir = Path(config.cache_dir) if config.cache_dir else out_dir / "cache"
+    caches = [LogCache(cache_log(p, cache_dir, spec)) for p in logs]
+    return TrainingSet(caches, config.num_sweeps)
+
+
+def _read_log(path: Path, upto_step: int) -> list[dict]:
+    """The loss records up to `upto_step` (a resumed run rewrites what came after)."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            if rec["step"] <= upto_step:
+                out.append(rec)
+    return out
+
+
+def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.PathLike, *,
+          model_config=None, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train AMDNet on `logs` (MCAP with label boxes) into `out_dir` and return the result.
+
+    `model_config`: the network to build (default `ModelConfig()`); on `resume` the network comes
+    from the latest checkpoint and a different `model_config` is an error. Without `resume` an
+    `out_dir` that already holds a run raises `OutputExistsError`.
+    """
+    from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
+    from workbench.model.loss import amdnet_loss
+
+    out_dir = Path(out_dir)
+    logs = [Path(p) for p in logs]
+    if not logs:
+        raise ConfigError("train needs at least one log")
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' asked for, but torch sees no CUDA device")
+    device = torch.device(config.device)
+
+    state = latest_state(out_dir) if out_dir.is_dir() else None
+    if state is not None and not resume:
+        raise OutputExistsError(f"{out_dir} already holds a run (step {state.step}); pass "
+                                "resume=True (--resume) to continue it or choose another folder")
+    if state is not None:
+        model, _ = load_checkpoint(state.model)
+        if model_config is not None and model_config != model.config:
+            raise ConfigError(f"{out_dir} was trained with another model config; resume without "
+                              "one or start a new run")
+    else:
+        torch.manual_seed(config.seed)  # the initial weights are part of the run's seed
+        model = AMDNet(model_config or ModelConfig())
+    model_config = model.config
+    model.to(device).train()
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_step_steps,
+                                                gamma=config.lr_gamma)
+    start = 0
+    if state is not None:
+        start = load_optimizer_state(state.optim, optimizer, scheduler)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "train_config.json").write_text(json.dumps(config.to_dict(), indent=1))
+    log_path = out_dir / "loss.jsonl"
+    kept = _read_log(log_path, start)
+    log_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+
+    data = _load_data(config, model_config, logs, out_dir)
+    meta = {"train_config": json.dumps(config.to_dict(), sort_keys=True),
+            "logs": json.dumps([p.name for p in logs])}
+    history: list[dict] = []
+    t0 = time.perf_counter()
+    with _progress(progress, start, config.steps) as advance, open(log_path, "a") as log_file:
+        for step in range(start + 1, config.steps + 1):
+            torch.manual_seed(config.seed * 1_000_003 + step)
+            batch = _batch(data, model_config.grid, config, step).to(device)
+            out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
+            parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta)
+            optimizer.zero_grad(set_to_none=True)
+            parts.total.backward()
+            if config.grad_clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
+            lr = optimizer.param_groups[0]["lr"]
+            optimizer.step()
+            scheduler.step()
+            rec = {"step": step, "loss": parts.total.item(), "vel": parts.vel.item(),
+                   "seg": parts.seg.item(), "lr": lr, "time_s": time.perf_counter() - t0}
+            history.append(rec)
+            log_file.write(json.dumps(rec) + "\n")
+            log_file.flush()
+            advance(rec)
+            if step % config.checkpoint_every_steps == 0 or step == config.steps:
+                save_train_state(out_dir, step, model, optimizer, scheduler, meta)
+                prune_checkpoints(out_dir, config.keep_checkpoints)
+    seconds = time.perf_counter() - t0
+    final_step = max(start, config.steps)
+    final = save_checkpoint(out_dir / "final.safetensors", model,
+                            metadata={**meta, "step": str(final_step)})
+    n = len(history)
+    return TrainResult(
+        steps=final_step, final_checkpoint=final, loss_log=log_path,
+        last_loss=history[-1]["loss"] if history else float("nan"), seconds=seconds,
+        seconds_per_step=seconds / n if n else float("nan"), resumed_from=start, history=history)
+
+
+class _progress:
+    """A rich progress bar showing the loss, or nothing when disabled."""
+
+    def __init__(self, enabled: bool, start: int, total: int) -> None:
+        self.enabled, self.start, self.total = enabled, start, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda rec: None
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        self._p = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
+                           TextColumn("{task.description}"), TimeElapsedColumn(),
+                           TimeRemainingColumn())
+        self._p.__enter__()
+        task = self._p.add_task("", total=self.total, completed=self.start)
+
+        def advance(rec: dict) -> None:
+            self._p.update(task, advance=1, description=(
+                f"loss {rec['loss']:.3f} vel {rec['vel']:.3f} seg {rec['seg']:.3f} "
+                f"lr {rec['lr']:.1e}"))
+        return advance
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._p.__exit__(*exc)
