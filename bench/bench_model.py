@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import statistics
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ import torch
 from workbench.grid import curr_from_prev
 from workbench.model import AMDNet, ModelConfig, MotionStream, Variant
 
+stream_clock_cpu = [False]  # --cpu-clock: time the stages in thread CPU time (robust to a shared CPU)
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
 DT_NS = 100_000_000
 
@@ -66,22 +68,23 @@ def _pose(t: int) -> np.ndarray:
 def _rnn_stages(stream: MotionStream, points: np.ndarray, pose: np.ndarray, times: dict[str, list[float]]) -> None:
     """One RNN streaming step, stage by stage (the same calls `MotionStream` makes)."""
     model, grid = stream.model, stream.grid
-    marks = [time.perf_counter()]
+    clock = time.thread_time if stream_clock_cpu[0] else time.perf_counter
+    marks = [clock()]
     pts = torch.from_numpy(points)
     voxels = model.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), grid, 1)
-    marks.append(time.perf_counter())
+    marks.append(clock())
     x = model.encode(voxels, 1, grid)
-    marks.append(time.perf_counter())
+    marks.append(clock())
     prev = stream._hidden
     cfp = None if prev is None else torch.from_numpy(curr_from_prev(stream._last_pose, pose)[None])
     stream._hidden = hidden = model.cell_step(x, prev, cfp, grid)
     stream._last_pose = pose
-    marks.append(time.perf_counter())
+    marks.append(clock())
     features = model.backbone(hidden)
-    marks.append(time.perf_counter())
+    marks.append(clock())
     velocity, seg = model.heads(features, hidden)
     _ = (velocity * (torch.sigmoid(seg) > 0.5)).numpy(), torch.sigmoid(seg).numpy()
-    marks.append(time.perf_counter())
+    marks.append(clock())
     for name, a, b in zip(("voxelise", "VFE", "warp+cell", "backbone", "heads"), marks, marks[1:]):
         times[name].append((b - a) * 1e3)
     times["sum of stages"].append((marks[-1] - marks[0]) * 1e3)
@@ -93,10 +96,17 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--sweeps", type=Path, default=KITTI)
     ap.add_argument("--skip-variants", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a ModelConfig field (a lever to try), e.g. --set bev_channels=16")
+    ap.add_argument("--cpu-clock", action="store_true",
+                    help="stage split in this thread's CPU time (use with --threads 1 on a shared CPU)")
     args = ap.parse_args()
+    stream_clock_cpu[0] = args.cpu_clock
     torch.set_num_threads(args.threads)
     sweeps, intensity_scale, source = _load_sweeps(args.sweeps)
-    base = ModelConfig(intensity_scale=intensity_scale)
+    overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    base = ModelConfig(intensity_scale=intensity_scale, **overrides)
     print(f"torch {torch.__version__}, {args.threads} threads, input: {source}, "
           f"{np.mean([len(s) for s in sweeps]):.0f} points/sweep, grid {base.grid.H}x{base.grid.W}")
     print(f"config: {base.to_dict()}")

@@ -7,7 +7,9 @@ x, y, z, intensity float32, t uint32 ns, ring uint16) with /tf at 20 Hz and a /t
 then times (best of `--repeat`, interleaved):
   baseline: `mcap.reader.make_reader(f).iter_messages()` over the whole file;
   readers:  `open_log(path).sweeps()` (decode + pose lookup, untwist off).
-Prints sweeps/s for both and the ratio readers/baseline (target >= 0.8).
+Prints sweeps/s (wall clock) for both and the ratio readers/baseline (target >= 0.8), and the
+same ratio in CPU time (all threads): the readers read ahead in a thread, so on an idle machine
+the wall ratio is the better one, while on a loaded machine the CPU ratio is the steadier figure.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mcap.reader import make_reader  # noqa: E402
 
 from readers import open_log  # noqa: E402
+from readers.mcap_io import McapSource  # noqa: E402
+from readers.pointcloud2 import decode_pointcloud2  # noqa: E402
 from readers.ros2_encode import pointcloud2, transform_stamped  # noqa: E402
 from readers.transforms import from_xyz_yaw  # noqa: E402
 from readers.writer import Compression, LogWriter  # noqa: E402
@@ -61,18 +65,45 @@ def write_log(path: Path, n_sweeps: int, n_points: int, compression: Compression
                 w.write_ros2("/lidar", PC2, pointcloud2(t, "lidar", cloud), t)
 
 
-def time_baseline(path: Path) -> float:
-    t = time.perf_counter()
+def time_baseline(path: Path) -> tuple[float, float]:
+    """(wall s, CPU s of this process)."""
+    t, c = time.perf_counter(), time.process_time()
     with open(path, "rb") as f:
         for _ in make_reader(f).iter_messages():
             pass
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.process_time() - c
 
 
-def time_readers(path: Path) -> tuple[float, int]:
-    t = time.perf_counter()
+def time_readers(path: Path) -> tuple[float, float, int]:
+    t, c = time.perf_counter(), time.process_time()
     n = sum(1 for _ in open_log(path).sweeps())
-    return time.perf_counter() - t, n
+    return time.perf_counter() - t, time.process_time() - c, n
+
+
+def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
+    """CPU ms per sweep of each stage, to see where the time goes."""
+    def cpu_ms(fn) -> float:
+        best = float("inf")
+        for _ in range(repeat):
+            c = time.process_time()
+            fn()
+            best = min(best, time.process_time() - c)
+        return best / n_sweeps * 1e3
+
+    def stock(validate: bool):
+        def run():
+            with open(path, "rb") as f:
+                for _ in make_reader(f, validate_crcs=validate).iter_messages():
+                    pass
+        return run
+
+    payloads = [m.data for _, _, m in McapSource(path).iter_messages(["/lidar"])]
+    parts = {
+        "mcap": stock(False), "mcap+crc": stock(True),
+        "McapSource": lambda: sum(1 for _ in McapSource(path).iter_messages()),
+        "decode": lambda: [decode_pointcloud2(d) for d in payloads],
+    }
+    return "  ".join(f"{k} {cpu_ms(fn):.2f}" for k, fn in parts.items())
 
 
 def main() -> None:
@@ -80,10 +111,12 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=50)
     ap.add_argument("--points", type=int, default=120_000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print CPU ms/sweep of mcap, mcap with CRCs, McapSource, decode")
     args = ap.parse_args()
     print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), best of {args.repeat}")
     print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "
-          f"{'ratio':>6}")
+          f"{'ratio':>6} {'cpu ratio':>10}")
     with tempfile.TemporaryDirectory() as d:
         for comp in (Compression.NONE, Compression.LZ4, Compression.ZSTD):
             path = Path(d) / f"bench_{comp.name.lower()}.mcap"
@@ -91,12 +124,15 @@ def main() -> None:
             base, ours, n = [], [], 0
             for _ in range(args.repeat):
                 base.append(time_baseline(path))
-                dt, n = time_readers(path)
+                *dt, n = time_readers(path)
                 ours.append(dt)
             assert n == args.sweeps, (n, args.sweeps)
-            b, o = args.sweeps / min(base), args.sweeps / min(ours)
+            b, o = args.sweeps / min(w for w, _ in base), args.sweeps / min(w for w, _ in ours)
+            cpu = min(c for _, c in base) / min(c for _, c in ours)
             print(f"{comp.name.lower():>11} {path.stat().st_size / 1e6:7.1f} {b:14.1f} {o:17.1f} "
-                  f"{o / b:6.2f}")
+                  f"{o / b:6.2f} {cpu:10.2f}")
+            if args.breakdown:
+                print(f"{'':>11} CPU ms/sweep: {breakdown(path, args.sweeps, args.repeat)}")
 
 
 if __name__ == "__main__":

@@ -98,7 +98,8 @@ def main() -> None:
     print(f"frames {n}, {args.points} points, grid {grid.H}x{grid.W}, 10 boxes")
     print(f"baseline (build numpy arrays): {baseline_ms:8.2f} ms/frame")
     print(f"log_frame:                     {log_ms:8.2f} ms/frame  ({log_ms / baseline_ms:.2f}x)")
-    print(f"incl. open + flush/close:      {total_ms:8.2f} ms/frame  ({total_ms / baseline_ms:.2f}x)")
+    print(f"incl. open + flush/close:      {total_ms:8.2f} ms/frame  "
+          f"({total_ms / baseline_ms:.2f}x)")
     for k, v in parts.items():
         print(f"  {k:30s} {v / n * 1e3:8.2f} ms/frame")
     print(f".rrd size: {size / n / 1e6:.2f} MB/frame")

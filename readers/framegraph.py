@@ -26,7 +26,8 @@ __all__ = ["FrameGraph"]
 class _Edge:
     """The samples of one parent -> child edge, kept sorted in growable arrays."""
 
-    __slots__ = ("parent", "child", "static", "n", "t", "q", "tr", "duplicates", "backwards")
+    __slots__ = ("parent", "child", "static", "n", "t", "q", "tr", "duplicates", "backwards",
+                 "_first")
 
     def __init__(self, parent: str, child: str) -> None:
         self.parent, self.child = parent, child
@@ -37,12 +38,14 @@ class _Edge:
         self.tr = np.empty((16, 3))
         self.duplicates = 0
         self.backwards = 0
+        self._first: np.ndarray | None = None  # (4, 4) of sample 0, cached for static use
 
     @property
     def name(self) -> str:
         return f"{self.parent} -> {self.child}"
 
     def add(self, t_ns: int, q: np.ndarray, tr: np.ndarray, static: bool) -> None:
+        self._first = None
         if static or self.static:
             if not static:
                 return  # a /tf sample for a mount that /tf_static already fixed: keep the mount
@@ -82,7 +85,10 @@ class _Edge:
     def at(self, times: np.ndarray, tolerance_ns: int, forced: bool) -> np.ndarray:
         """(K, 4, 4) parent_from_child at (K,) int64 times."""
         if self.static or (forced and self.n == 1):
-            return np.broadcast_to(matrices_from_quat(self.q[0], self.tr[0]), (times.size, 4, 4))
+            if self._first is None:
+                self._first = matrices_from_quat(self.q[0], self.tr[0])
+            return self._first[None] if times.size == 1 else \
+                np.broadcast_to(self._first, (times.size, 4, 4))
         q, tr = interpolate(self.t[:self.n], self.q[:self.n], self.tr[:self.n], times,
                             tolerance_ns=tolerance_ns, what=f"transform {self.name}")
         return matrices_from_quat(q, tr)
@@ -163,10 +169,11 @@ class FrameGraph:
         return all(self._edges[f].covers(t_ns) for f in frames)
 
     def _root_from(self, frame: str, times: np.ndarray, forced: bool) -> np.ndarray:
-        out = np.broadcast_to(np.eye(4), (times.size, 4, 4))
+        out = None
         for f in self.path_to_root(frame)[:-1]:
-            out = self._edges[f].at(times, self.tolerance_ns, forced) @ out  # parent_from_frame
-        return out
+            m = self._edges[f].at(times, self.tolerance_ns, forced)  # parent_from_f
+            out = m if out is None else m @ out
+        return np.broadcast_to(np.eye(4), (times.size, 4, 4)) if out is None else out
 
     def lookup(self, target: str, source: str, t_ns, *, forced: bool = True) -> np.ndarray:
         """`target_from_source` at a scalar time (4, 4) or at (K,) times (K, 4, 4)."""

@@ -6,6 +6,8 @@ its chain has a sample at or after the time it needs (the sweep time, or the las
 when untwisting), or until `lookahead_ns` of log time has passed since it (then it is resolved
 with what has arrived: interpolation, else extrapolation within the tolerance, else an error).
 Memory is flat in log length: only the queue's clouds and the (small) pose samples are held.
+A dynamic edge published once (a one-shot map -> odom on /tf) never settles a sweep: such
+sweeps wait the full `lookahead_ns` and the lone sample is then treated as static.
 
 World frame: `world_frame` when given, else the root of the transform tree that holds the cloud's
 frame, fixed at the first sweep (`Log.world_frame`). `Sweep.world_from_sensor` is
@@ -30,12 +32,12 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from readers._prefetch import prefetch
 from readers.cloud import CloudDecoder, DecodedCloud
 from readers.decoders import DECODERS, find_decoder
 from readers.discovery import (Candidates, find_candidates, list_channels, select_lidar,
                                select_pose_source)
 from readers.framegraph import FrameGraph
-from readers._prefetch import prefetch
 from readers.mcap_io import LogHealth, McapSource
 from readers.posetrack import DEFAULT_TOLERANCE_NS
 from readers.poses import BODY, PoseMessageReader, PoseSource, clean_frame
@@ -209,6 +211,10 @@ class Log:
 
     def _world(self, graph: FrameGraph, frame: str) -> str:
         if self.world_frame is None:
+            if frame not in graph.frames():
+                raise PoseError(f"frame {frame!r} is in no transform of the pose source "
+                                f"({self.pose_source.describe()}); its frames are "
+                                f"{sorted(graph.frames()) or 'none'}")
             self.world_frame = graph.root_of(frame)
         return self.world_frame
 
@@ -217,6 +223,8 @@ class Log:
             return True
         frame = clean_frame(item.cloud.frame_id)
         self._tie_body(graph, frame, False)
+        if frame not in graph.frames() and frame != self.world_frame:
+            return False
         world = self.world_frame or graph.root_of(frame)
         return graph.covers(world, frame, item.needed_ns)
 

@@ -29,7 +29,8 @@ DEFAULT_TOLERANCE_NS = 50_000_000  # 50 ms: half a sweep at 10 Hz
 
 def matrices_from_quat(quat_xyzw: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """(M, 4) xyzw unit quaternions + (M, 3) translations -> (M, 4, 4) float64 transforms."""
-    x, y, z, w = np.moveaxis(np.asarray(quat_xyzw, dtype=np.float64), -1, 0)
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     out = np.zeros(x.shape + (4, 4))
     out[..., 0, 0] = 1 - 2 * (y * y + z * z)
     out[..., 0, 1] = 2 * (x * y - z * w)

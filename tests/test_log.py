@@ -11,7 +11,7 @@ from readers.writer import LogWriter
 from tests._readers import PC2, ring_cloud, write_drive
 from tests.test_poses import _odom
 from workbench.errors import (AmbiguousSourceError, DecodeError, ExtrapolationError, NotMcapError,
-                              SourceNotFoundError, UnknownSchemaError)
+                              PoseError, SourceNotFoundError, UnknownSchemaError)
 
 T0 = 1_700_000_000_000_000_000
 MS = 1_000_000
@@ -178,3 +178,38 @@ def test_malformed_cloud_is_a_decode_error(tmp_path):
     write_drive(tmp_path / "a.mcap", extra=lambda w: w.write_ros2("/lidar", PC2, msg, T0 + 40 * MS))
     with pytest.raises(DecodeError, match="/lidar message at log time"):
         list(open_log(tmp_path / "a.mcap").sweeps())
+
+
+def test_cloud_frame_outside_the_tf_tree(tmp_path):
+    """A cloud whose frame no transform mentions is a PoseError naming the known frames."""
+    with LogWriter(tmp_path / "b.mcap") as w:
+        for k in range(4):
+            t = T0 + k * 50 * MS
+            w.write_ros2("/odom", "nav_msgs/msg/Odometry", _odom(t, "odom", "base_link",
+                                                             np.eye(4)), t)
+        w.write_ros2("/lidar", PC2, pointcloud2(T0 + 60 * MS, "velodyne", ring_cloud()),
+                     T0 + 60 * MS)
+    with pytest.raises(PoseError, match="velodyne.*base_link"):
+        list(open_log(tmp_path / "b.mcap").sweeps())
+
+
+def test_sweeps_stream(tmp_path, monkeypatch):
+    """The first sweep comes out after a few messages, not after the whole log was read."""
+    from readers.mcap_io import McapSource
+
+    write_drive(tmp_path / "a.mcap", n_sweeps=40)
+    consumed = []
+    original = McapSource.iter_messages
+
+    def counting(self, *args, **kw):
+        for item in original(self, *args, **kw):
+            consumed.append(item[1].topic)
+            yield item
+
+    monkeypatch.setattr(McapSource, "iter_messages", counting)
+    it = open_log(tmp_path / "a.mcap").sweeps()
+    next(it)
+    # 124 messages (40 clouds over 4 s); the one-shot map -> odom on /tf holds a sweep back for
+    # at most lookahead_ns (1 s: ~10 sweeps + their /tf)
+    assert len(consumed) < 45
+    it.close()

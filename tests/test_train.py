@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -255,7 +256,8 @@ def test_tiny_training_overfits_one_batch(tiny_log, tmp_path) -> None:
 
 
 def test_resume_continues_step_and_optimizer(tiny_log, tmp_path) -> None:
-    """5 steps, then a resumed run to 10, match an uninterrupted 10-step run exactly."""
+    """5 steps, then a resumed run to 10, match an uninterrupted 10-step run (losses, weights,
+    learning rates)."""
     import torch
 
     from workbench.model import load_checkpoint
@@ -263,7 +265,7 @@ def test_resume_continues_step_and_optimizer(tiny_log, tmp_path) -> None:
     from workbench.train.state import latest_state
 
     kw = dict(batch_size=2, crop_m=8.0, checkpoint_every_steps=5, seed=2, num_threads=2,
-              cache_dir=str(tmp_path / "cache"))
+              lr_step_steps=3, lr_gamma=0.5, cache_dir=str(tmp_path / "cache"))
     train(TrainConfig(steps=5, **kw), [tiny_log], tmp_path / "a", model_config=_tiny_model(),
           progress=False)
     r = train(TrainConfig(steps=10, **kw), [tiny_log], tmp_path / "a", resume=True, progress=False)
@@ -279,6 +281,9 @@ def test_resume_continues_step_and_optimizer(tiny_log, tmp_path) -> None:
         torch.testing.assert_close(va, vb, rtol=1e-4, atol=1e-5, msg=k)
     lines = (tmp_path / "a" / "loss.jsonl").read_text().splitlines()
     assert len(lines) == 10
+    # StepLR: the update of step k uses lr0 * gamma ** ((k - 1) // step_size), across the resume.
+    lrs = [json.loads(line)["lr"] for line in lines]
+    np.testing.assert_allclose(lrs, [3e-4 * 0.5 ** ((k - 1) // 3) for k in range(1, 11)])
 
 
 def test_existing_run_needs_resume(tiny_log, tmp_path) -> None:
@@ -306,3 +311,23 @@ def test_cli_train_runs_and_resumes(tiny_log, tmp_path) -> None:
     again = CliRunner().invoke(app, args + ["--steps", "2", "--resume"])
     assert again.exit_code == 0, again.output
     assert "step 2" in again.output and (tmp_path / "run" / "final.safetensors").is_file()
+
+
+def test_training_on_a_simulated_log(tmp_path) -> None:
+    """The simulator's `train` preset log (short, coarse sensor) caches, labels and trains."""
+    from workbench.sim import preset_config, sensor_preset, simulate_log
+    from workbench.train import TrainConfig, train
+    from workbench.train.dataset import CacheSpec, LogCache, cache_log
+
+    log = tmp_path / "sim.mcap"
+    simulate_log(preset_config("train", seed=3, duration_s=0.7,
+                               sensor=sensor_preset("hdl64", columns=600)), log)
+    cache = LogCache(cache_log(log, tmp_path / "cache", CacheSpec()))
+    assert len(cache) == 7 and len(cache.sequence_ends(5)) == 3
+    s = cache.sample(6, 5)
+    assert s.ignore_points is not None and s.ignore_points.any()  # the sim's GT movers
+    assert len(s.boxes) > 0
+    cfg = TrainConfig(steps=2, batch_size=1, num_sweeps=3, crop_m=8.0, num_threads=2,
+                      cache_dir=str(tmp_path / "cache"))
+    r = train(cfg, [log], tmp_path / "run", model_config=_tiny_model(), progress=False)
+    assert r.steps == 2 and all(np.isfinite(h["loss"]) for h in r.history)

@@ -376,12 +376,14 @@ def _objects_msg(frame: MotionFrame):
         e = m.entities.add(timestamp=_pb_time(frame.t_ns), frame_id="lidar", id=f"obj{k}")
         cube = e.cubes.add()
         cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = o.center_m
-        cube.pose.orientation.z, cube.pose.orientation.w = np.sin(o.yaw_rad / 2), np.cos(o.yaw_rad / 2)
+        cube.pose.orientation.z = np.sin(o.yaw_rad / 2)
+        cube.pose.orientation.w = np.cos(o.yaw_rad / 2)
         cube.size.x, cube.size.y, cube.size.z = o.size_m
         arrow = e.arrows.add(shaft_length=o.speed_mps)
         heading = np.arctan2(o.velocity_mps[1], o.velocity_mps[0])
         arrow.pose.position.x, arrow.pose.position.y, arrow.pose.position.z = o.center_m
-        arrow.pose.orientation.z, arrow.pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
+        arrow.pose.orientation.z = np.sin(heading / 2)
+        arrow.pose.orientation.w = np.cos(heading / 2)
         e.metadata.add(key="track_id", value=str(o.track_id))
         e.metadata.add(key="speed_mps", value=f"{o.speed_mps:.6f}")
     return m
@@ -391,18 +393,23 @@ def write_motion_mcap(path: Path, pairs, *, skip: tuple[str, ...] = (), pad: int
     """An annotated log in the /motion/* contract of viz.motion_mcap, written with LogWriter."""
     from readers.writer import LogWriter
     with LogWriter(path) as w:
-        for s, f in pairs:
-            msgs = {
-                "/motion/velocity_grid": _grid_msg(GRID, f.t_ns, {
-                    "vx": f.velocity[0], "vy": f.velocity[1],
-                    "speed": np.hypot(f.velocity[0], f.velocity[1])}, pad),
-                "/motion/dynamic_grid": _grid_msg(GRID, f.t_ns, {"p_dynamic": f.dynamic_prob}),
-                "/motion/points": _cloud_msg(s, f),
-                "/motion/objects": _objects_msg(f),
-            }
-            for topic, m in msgs.items():
-                if topic not in skip:
-                    w.write_protobuf(topic, m, s.log_time_ns)
+        _write_motion(w, pairs, skip=skip, pad=pad)
+
+
+def _write_motion(w, pairs, *, skip: tuple[str, ...] = (), pad: int = 0) -> None:
+    """Write the /motion/* messages of `pairs` into an open LogWriter."""
+    for s, f in pairs:
+        msgs = {
+            "/motion/velocity_grid": _grid_msg(GRID, f.t_ns, {
+                "vx": f.velocity[0], "vy": f.velocity[1],
+                "speed": np.hypot(f.velocity[0], f.velocity[1])}, pad),
+            "/motion/dynamic_grid": _grid_msg(GRID, f.t_ns, {"p_dynamic": f.dynamic_prob}),
+            "/motion/points": _cloud_msg(s, f),
+            "/motion/objects": _objects_msg(f),
+        }
+        for topic, m in msgs.items():
+            if topic not in skip:
+                w.write_protobuf(topic, m, s.log_time_ns)
 
 
 def test_motion_mcap_round_trip(tmp_path):
@@ -465,7 +472,7 @@ def test_view_rejects_range_options_for_an_rrd(tmp_path):
 
 
 def test_screenshot_names_missing_system_packages(tmp_path, monkeypatch):
-    """Without a display, xvfb-run or a Vulkan driver, --screenshot says which packages to install."""
+    """Without a display, xvfb-run or a Vulkan driver, --screenshot names the packages."""
     import viz.view as vv
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
@@ -482,3 +489,60 @@ def test_headless_screenshot(tmp_path):
     record(tmp_path / "a.rrd", n_frames=2)
     out = screenshot(tmp_path / "a.rrd", tmp_path / "a.png", window_size="640x360")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rendered_annotated_log_takes_poses_from_its_input_records(tmp_path):
+    """world/ego follows the input log's own LiDAR + /tf poses at each sweep's time."""
+    from dataclasses import replace
+
+    from tests._readers import write_drive
+    from viz.view import render_motion_mcap
+    period, t0 = 100_000_000, 1_700_000_000_000_000_000
+    pairs = []
+    for i in range(3):
+        s, f = make_pair(i)
+        t = t0 + i * period + period // 3  # write_drive's sweep stamps and log times
+        pairs.append((replace(s, t_ns=t, log_time_ns=t + 1000), replace(f, t_ns=t)))
+    truth = write_drive(tmp_path / "a.motion.mcap", n_sweeps=3, period_ns=period, t0_ns=t0,
+                        extra=lambda w: _write_motion(w, pairs))
+    render_motion_mcap(tmp_path / "a.motion.mcap", tmp_path / "a.rrd")
+    ego = read_rrd(tmp_path / "a.rrd")["/world/ego"]
+    assert np.allclose([t[0] for t in ego["Transform3D:translation"]],
+                       [p[:3, 3] for p in truth], atol=1e-4)
+
+
+def test_recorder_logs_into_a_callers_stream(tmp_path):
+    """Given a RecordingStream, Recorder logs into it and leaves its sinks to the caller."""
+    import uuid
+    stream = rr.RecordingStream("caller", recording_id=uuid.uuid4())
+    stream.save(tmp_path / "c.rrd")
+    rec = Recorder(stream)
+    rec.log_frame(*make_pair(0))
+    rec.close()
+    stream.log("extra", rr.Points3D([[0.0, 0.0, 0.0]]))  # still open after close()
+    stream.disconnect()
+    rrd = read_rrd(tmp_path / "c.rrd")
+    assert rrd["/world/ego"]["frame"] == [0] and "/extra" in rrd
+
+
+def test_decodes_what_the_annotate_encoder_writes(tmp_path):
+    """read_motion_frames inverts workbench.outputs.MotionChannelWriter (foxglove encoding)."""
+    from readers.writer import LogWriter
+    from viz.motion_mcap import read_motion_frames
+    from workbench.outputs import MotionChannelWriter
+    pairs = [make_pair(i) for i in range(2)]
+    with LogWriter(tmp_path / "a.motion.mcap") as w:
+        enc = MotionChannelWriter(w)
+        for s, f in pairs:
+            enc.write(s, f)
+    got = list(read_motion_frames(tmp_path / "a.motion.mcap"))
+    assert [f.index for _, f in got] == [0, 1]
+    for (s0, f0), (s1, f1) in zip(pairs, got):
+        assert f1.grid == GRID and np.array_equal(f1.velocity, f0.velocity)
+        assert np.array_equal(f1.dynamic_prob, f0.dynamic_prob)
+        assert np.array_equal(s1.points, s0.points) and s1.fields == s0.fields
+        assert np.array_equal(f1.point_dynamic, f0.point_dynamic)
+        assert [o.track_id for o in f1.objects] == [o.track_id for o in f0.objects]
+        assert np.allclose([o.velocity_mps for o in f1.objects],
+                           [o.velocity_mps for o in f0.objects], atol=1e-3)
+        assert np.allclose([o.yaw_rad for o in f1.objects], [o.yaw_rad for o in f0.objects])

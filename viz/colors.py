@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from workbench.errors import InputError
+
 __all__ = [
     "STATIC_POINT_RGB",
     "hsv_to_rgb",
@@ -33,7 +35,7 @@ STATIC_POINT_RGB = (128, 128, 128)
 
 
 def hsv_to_rgb(h_deg: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Hue (degrees, any range), saturation and value in [0, 1], same shape (...) -> (..., 3) uint8."""
+    """(...) hue in degrees (any range), saturation and value in [0, 1] -> (..., 3) uint8 RGB."""
     h6 = np.asarray(h_deg, dtype=np.float32) / 60.0
     h6 = h6 - 6.0 * np.floor(h6 / 6.0)  # [0, 6); floor is much cheaper than a float modulo
     s = np.asarray(s, dtype=np.float32)
@@ -50,7 +52,7 @@ def velocity_hsv(vx: np.ndarray, vy: np.ndarray, *, max_speed_mps: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(...) vx, vy in m/s -> ((...) hue in degrees [0, 360), (...) saturation in [0, 1])."""
     if not max_speed_mps > 0:
-        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps}")
+        raise InputError(f"max_speed_mps must be > 0, got {max_speed_mps}")
     vx, vy = _finite(vx), _finite(vy)
     hue = np.degrees(np.arctan2(vy, vx))  # (-180, 180]
     hue += 360.0 * (hue < 0)
@@ -78,7 +80,7 @@ def _rgb_moving(vx: np.ndarray, vy: np.ndarray, max_speed_mps: float
 def velocity_rgb(vx: np.ndarray, vy: np.ndarray, *, max_speed_mps: float) -> np.ndarray:
     """(...) vx, vy in m/s -> (..., 3) uint8; zero velocity is white."""
     if not max_speed_mps > 0:
-        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps}")
+        raise InputError(f"max_speed_mps must be > 0, got {max_speed_mps}")
     return _rgb_moving(vx, vy, max_speed_mps)[0]
 
 
@@ -88,7 +90,7 @@ def velocity_rgba(vx: np.ndarray, vy: np.ndarray, *, max_speed_mps: float) -> np
     Its RGB part equals `velocity_rgb`.
     """
     if not max_speed_mps > 0:
-        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps}")
+        raise InputError(f"max_speed_mps must be > 0, got {max_speed_mps}")
     rgb, moving = _rgb_moving(vx, vy, max_speed_mps)
     return np.concatenate([rgb, (moving * np.uint8(255)).astype(np.uint8)[..., None]], axis=-1)
 
@@ -98,7 +100,7 @@ def point_rgb(velocity: np.ndarray, dynamic: np.ndarray, *, max_speed_mps: float
     velocity = np.asarray(velocity)
     dynamic = np.asarray(dynamic, dtype=bool)
     if velocity.ndim != 2 or velocity.shape[1] < 2 or dynamic.shape != velocity.shape[:1]:
-        raise ValueError(f"expected (N, 2) velocity and (N,) dynamic, got {velocity.shape} and "
+        raise InputError(f"expected (N, 2) velocity and (N,) dynamic, got {velocity.shape} and "
                          f"{dynamic.shape}")
     rgb = np.empty((len(dynamic), 3), dtype=np.uint8)
     rgb[:] = STATIC_POINT_RGB

@@ -87,6 +87,7 @@ def log_velocity_grid(rec: rr.RecordingStream, grid: GridConfig, velocity: np.nd
                                              channel_datatype="U8"),
             cell_size=grid.cell_m,
             translation=[grid.x_min_m, grid.y_min_m, ground_z_m],
+            opacity=0.99,  # below 1 turns on blending, so alpha-0 (static) cells are see-through
         ))
 
 

@@ -1,6 +1,7 @@
 """Decode the `/motion/*` channels of an annotated log back into (Sweep, MotionFrame) pairs.
 
-The contract (DESIGN.md section 4, made exact here; annotate writes it, tests pin it):
+The contract (DESIGN.md section 4; `workbench.outputs.MotionChannelWriter` writes it, and a
+test decodes that writer's output):
 - All messages of one sweep share one MCAP log time, and sweeps have increasing log times.
   Messages are grouped by log time; `t_ns` is the grids' `timestamp`.
 - `/motion/velocity_grid`: `foxglove.Grid` in the sweep's sensor frame (`frame_id`). `pose` is
@@ -12,10 +13,10 @@ The contract (DESIGN.md section 4, made exact here; annotate writes it, tests pi
 - `/motion/points` (optional): `foxglove.PointCloud`, identity pose, fields `x`, `y`, `z`, any
   input fields, float32 `vx`, `vy` and `dynamic` (any numeric type; non-zero = dynamic).
 - `/motion/objects` (optional): `foxglove.SceneUpdate`, one `SceneEntity` per object with one
-  cube (pose = centre + yaw quaternion, size = (length, width, height)) and one arrow whose pose
-  is at the centre and whose +x axis points along the velocity; metadata `track_id` (int) and
+  cube (pose = centre + yaw quaternion, size = (length, width, height)) and one arrow whose +x
+  axis points along the velocity (its position is not used); metadata `track_id` (int) and
   `speed_mps` (float). Velocity = speed_mps times the arrow's heading; metadata `vx_mps` and
-  `vy_mps`, when present, are used instead.
+  `vy_mps`, when present, are used instead. Deletions are ignored (each update is complete).
 World poses are not in these channels: pass `world_from_sensor(t_ns)` (e.g. from the input
 log's pose source, see `viz.view`); without it every sweep is at the world origin.
 """
@@ -104,7 +105,8 @@ def decode_grid(msg, names: tuple[str, ...], what: str) -> tuple[GridConfig, dic
 
 
 def decode_cloud(msg, what: str) -> tuple[np.ndarray, tuple[str, ...], np.ndarray, np.ndarray]:
-    """foxglove.PointCloud -> ((N, C) float32 points, fields from x, y, z, (N, 2) vxy, (N,) bool)."""
+    """foxglove.PointCloud -> ((N, C) float32 points, their field names from x, y, z,
+    (N, 2) float32 vx, vy, (N,) bool dynamic)."""
     stride = int(msg.point_stride)
     if stride <= 0 or len(msg.data) % stride:
         raise DecodeError(f"{what}: {len(msg.data)} data bytes are not a multiple of the point "
@@ -201,7 +203,8 @@ def _assemble(path, log_time: int, group: dict, index: int, world_from_sensor
     grid, v = decode_grid(vmsg, ("vx", "vy"), f"{where}: velocity_grid")
     dgrid, d = decode_grid(group["dynamic_grid"][1], ("p_dynamic",), f"{where}: dynamic_grid")
     if dgrid != grid:
-        raise DecodeError(f"{where}: the dynamic grid {dgrid} differs from the velocity grid {grid}")
+        raise DecodeError(f"{where}: the dynamic grid {dgrid} differs from the velocity grid "
+                          f"{grid}")
     t_ns = _ns(vmsg.timestamp)
     if "points" in group:
         points, fields, vxy, dyn = decode_cloud(group["points"][1], f"{where}: points")

@@ -48,7 +48,7 @@ def viewer_command(rrd: str | os.PathLike, *, web: bool = False, bind: str = "12
     grpc_port = str(port) if port else ("9876" if web else "auto")
     cmd = [*_rerun(), str(rrd), "--bind", bind, "--port", grpc_port]
     if web:
-        cmd += ["--web-viewer", "--web-viewer-port", str(web_port if web_port is not None else 9090)]
+        cmd += ["--web-viewer", "--web-viewer-port", str(9090 if web_port is None else web_port)]
     if screenshot_to is not None:
         cmd += ["--screenshot-to", str(screenshot_to), "--window-size", window_size,
                 "--hide-welcome-screen"]
@@ -123,7 +123,9 @@ def _check_headless() -> list[str]:
     if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
         if shutil.which("xvfb-run") is None:
             missing.append("xvfb")
-        prefix = ["xvfb-run", "-a", "-s", "-screen 0 1920x1080x24"]
+        # A screen much larger than the window: the pointer starts at the screen's centre,
+        # outside the window, so no hover tooltip lands in the picture.
+        prefix = ["xvfb-run", "-a", "-s", "-screen 0 8000x6000x24"]
     if missing:
         raise MissingDependencyError(
             f"--screenshot renders headless with Mesa's Vulkan driver on a virtual display; "
@@ -175,8 +177,8 @@ def view(path: str | os.PathLike, *, web: bool = False, bind: str = "127.0.0.1",
     picked = [f for f in ("frame_start", "frame_end", "frame_every", "point_every", "max_points")
               if getattr(config, f) != getattr(default, f)]
     if suffix == ".rrd" and picked:
-        raise InputError(f"{', '.join(picked)} apply when rendering an .mcap; {path} is an .rrd "
-                         "and is shown as recorded")
+        raise InputError(f"frame range and decimation ({', '.join(picked)}) only apply when "
+                         f"rendering an .mcap; {path} is an .rrd and is shown as recorded")
     if screenshot_to is not None:
         config = replace(config, collapse_panels=True)  # the picture shows only the views
     with tempfile.TemporaryDirectory(prefix="workbench-view-") as d:

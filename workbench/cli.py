@@ -106,9 +106,14 @@ def train_cmd(
     checkpoint_every: int = typer.Option(1000, "--checkpoint-every", help="Steps between checkpoints."),
     seed: int = typer.Option(0, "--seed", help="Seed of sampling and initialisation."),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Log cache (default OUT/cache)."),
+    intensity_scale: float = typer.Option(
+        255.0, "--intensity-scale",
+        help="Raw intensity divided by this is the model input (1 for [0, 1] reflectance, as the "
+             "simulator writes; 255 for 8-bit). Ignored on --resume (the checkpoint's config)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
+    from workbench.model import ModelConfig
     from workbench.sim.config import parse_enum
     from workbench.train import LabelSource, TrainConfig, train
 
@@ -119,9 +124,31 @@ def train_cmd(
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir),
     )
-    r = train(config, logs, out, resume=resume, progress=not quiet)
+    model_config = None if resume else ModelConfig(intensity_scale=intensity_scale)
+    r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet)
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
+
+
+@app.command("simulate")
+def simulate_cmd(
+    out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),
+    preset: str = typer.Option("demo", "--preset", help="demo | train | benchmark."),
+    seed: int = typer.Option(0, "--seed", help="World/traffic seed (benchmark seeds are held out)."),
+    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Log length (s)."),
+    sensor: Optional[str] = typer.Option(None, "--sensor", help="hdl64 | vlp32c | os128."),
+    encoding: str = typer.Option("ros2", "--encoding", help="ros2 | foxglove."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+):
+    """Simulate a labelled LiDAR log (ground truth on /gt/points, /gt/boxes, /gt/detections)."""
+    from workbench.sim import preset_config, simulate_log
+    from workbench.sim.config import Encoding, parse_enum
+
+    cfg = preset_config(preset, seed=seed, duration_s=duration_s, sensor=sensor,
+                        encoding=parse_enum(Encoding, encoding, "encoding"))
+    s = simulate_log(cfg, out, overwrite=force)
+    typer.echo(f"wrote {s.path}: {s.sweeps} sweeps, {s.points} points, {s.movers} movers, "
+               f"{s.duration_s:.1f} s simulated in {s.elapsed_s:.1f} s")
 
 
 @import_app.command("kitti")

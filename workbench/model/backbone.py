@@ -65,7 +65,6 @@ class ResNet18FPN(nn.Module):
         self.layer4 = _stage(4 * w, 8 * w, 2)  # stride 32
         self.lateral = nn.ModuleList(
             nn.Conv2d(c, fpn_channels, 1) for c in (w, w, 2 * w, 4 * w, 8 * w))
-        self.smooth = nn.Conv2d(fpn_channels, fpn_channels, 3, padding=1)
         self.out_channels = fpn_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -80,4 +79,5 @@ class ResNet18FPN(nn.Module):
         for lateral, c in zip(reversed(self.lateral[:-1]), reversed(feats[:-1])):
             # Sizes are ceil-halved per stride, so upsample to the finer map's exact size.
             p = lateral(c) + F.interpolate(p, size=c.shape[-2:], mode="nearest")
-        return self.smooth(p)  # (B, fpn, H/2, W/2)
+        # No 3x3 smoothing of the merged map here: each head starts with its own 3x3 conv.
+        return p  # (B, fpn, H/2, W/2)

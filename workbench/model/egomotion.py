@@ -22,7 +22,8 @@ def warp(hidden: torch.Tensor, curr_from_prev: torch.Tensor, grid: GridConfig) -
       frame. Only its yaw and planar shift are used (`workbench.grid.warp_theta`).
     - Bilinear interpolation, zeros outside the previous map, `align_corners=ALIGN_CORNERS`
       (False): content at metric p in the previous frame lands at `curr_from_prev @ p`.
-    - Differentiable with respect to `hidden` (and the transform); any float dtype.
+    - Differentiable with respect to `hidden` (and the transform); any float dtype. A channels-last
+      input gives a channels-last output.
     """
     B, C, H, W = hidden.shape
     if curr_from_prev.shape != (B, 4, 4):
@@ -31,5 +32,7 @@ def warp(hidden: torch.Tensor, curr_from_prev: torch.Tensor, grid: GridConfig) -
         raise InputError(f"hidden is {H}x{W} but the grid is {grid.H}x{grid.W}")
     theta = warp_theta(grid, curr_from_prev.to(device=hidden.device)).to(hidden.dtype)  # (B, 2, 3)
     sample_at = F.affine_grid(theta, [B, C, H, W], align_corners=ALIGN_CORNERS)  # (B, H, W, 2)
-    return F.grid_sample(hidden, sample_at, mode="bilinear", padding_mode="zeros",
-                         align_corners=ALIGN_CORNERS)
+    out = F.grid_sample(hidden, sample_at, mode="bilinear", padding_mode="zeros", align_corners=ALIGN_CORNERS)
+    if hidden.is_contiguous(memory_format=torch.channels_last) and not hidden.is_contiguous():
+        out = out.contiguous(memory_format=torch.channels_last)  # keep the caller's layout for its convs
+    return out

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["OutputHead", "MotionHeads"]
+
+
+def _pointwise(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """A 1x1 conv as a matmul over channels (B, C, H, W) -> (B, C', H, W): the same result, but
+    torch's CPU conv picks a slow path for 1x1 kernels with few output channels."""
+    y = F.linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias)  # (B, H, W, C')
+    return y.permute(0, 3, 1, 2)  # (B, C', H, W), channels-last memory
 
 
 class OutputHead(nn.Module):
@@ -20,13 +28,15 @@ class OutputHead(nn.Module):
         self.conv = nn.Sequential(
             nn.Conv2d(in_channels, head_channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(head_channels), nn.ReLU(inplace=True))
-        self.up = nn.ConvTranspose2d(head_channels, out_channels, 2, stride=2)
+        # A 2x2 stride-2 transposed conv written as a 1x1 conv to 4 sub-cells + pixel shuffle:
+        # the same map, on CPU several times faster than ConvTranspose2d.
+        self.up = nn.Conv2d(head_channels, 4 * out_channels, 1)
         self.skip = nn.Conv2d(full_channels, out_channels, 1, bias=False)
 
     def forward(self, features: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
         B, C, H, W = full.shape
-        up = self.up(self.conv(features))[:, :, :H, :W]  # (B, out, H, W): crop the odd-size pad
-        return up + self.skip(full)
+        up = F.pixel_shuffle(_pointwise(self.up, self.conv(features)), 2)[:, :, :H, :W]  # (B, out, H, W)
+        return up + _pointwise(self.skip, full)
 
 
 class MotionHeads(nn.Module):

@@ -14,6 +14,7 @@ from workbench.grid import GridConfig, curr_from_prev
 from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
 from workbench.model.config import Variant
 from workbench.model.egomotion import warp
+from workbench.model.inference import optimize_for_inference
 
 __all__ = ["MotionStream", "ResetReason", "StepResult"]
 
@@ -51,12 +52,14 @@ class MotionStream:
     `max_gap_ns`, when time goes backwards or repeats, or (odometry variants: RNN, CONV3D, PCT)
     when the sweep's pose is None. A sweep without a pose is processed from a fresh state and its
     state is not kept (it cannot be warped into the next frame). NO_ODO ignores poses.
-    `points` rows with a NaN or inf are dropped and counted; `grid` defaults to the model's.
+    `points` rows with a NaN or inf are dropped and counted; `grid` defaults to the model's. The
+    stream runs on its own inference copy of `model` (`optimize=True`); the caller's is untouched.
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
-                 max_gap_ns: int = 300_000_000):
-        self.model = model.to(device).eval()
+                 max_gap_ns: int = 300_000_000, optimize: bool = True):
+        # optimize: run a BN-folded, channels-last copy (`inference.optimize_for_inference`).
+        self.model = (optimize_for_inference(model) if optimize else model.eval()).to(device)
         self.config = model.config
         self.device = torch.device(device)
         self.grid = grid if grid is not None else self.config.grid

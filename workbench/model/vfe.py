@@ -105,7 +105,7 @@ class BevEncoder(nn.Module):
         Z = self.num_layers_z
         ncol = voxels.columns.shape[0]
         flat = voxels.column * Z + voxels.coords[:, 1]  # (M,) row in the (Ncol*Z, C) matrix
-        stacked = voxel_features.new_zeros((ncol * Z, C)).index_copy(0, flat, voxel_features)
+        stacked = voxel_features.new_zeros((ncol * Z, C)).index_copy_(0, flat, voxel_features)
         return stacked.view(ncol, Z * C)  # (Ncol, Z*C), layer-major
 
     def scatter_dense(self, column_features: torch.Tensor, voxels: Voxels, batch_size: int,
@@ -115,7 +115,7 @@ class BevEncoder(nn.Module):
         H, W = grid.H, grid.W
         cols = voxels.columns
         flat = (cols[:, 0] * H + cols[:, 1]) * W + cols[:, 2]
-        dense = column_features.new_zeros((batch_size * H * W, C)).index_copy(0, flat, column_features)
+        dense = column_features.new_zeros((batch_size * H * W, C)).index_copy_(0, flat, column_features)
         return dense.view(batch_size, H, W, C).permute(0, 3, 1, 2)  # (B, C', H, W), channels-last memory
 
     def forward(self, voxels: Voxels, batch_size: int, grid: GridConfig) -> torch.Tensor:

@@ -60,6 +60,11 @@ class Scan:
         return len(self.elevation_rad)
 
 
+def _take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Rows `idx` of `a`: np.take is ~10x faster than fancy indexing for row gathers."""
+    return np.take(a, idx, axis=0)
+
+
 def make_scan(sensor: SensorConfig, slices: int) -> Scan:
     C = sensor.columns
     az = np.pi - 2 * np.pi * (np.arange(C) + 0.5) / C  # clockwise, starting behind the car
@@ -229,8 +234,8 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
             wid = sel[wid]
             open_ = depth[ray] > d_min[wid]
             wid, col, ray = wid[open_], col[open_], ray[open_]
-            t_in, t_out = intersect(kind, o32[col], d32[ray], c32[wid], h32[wid], cos32[wid],
-                                    sin32[wid])
+            t_in, t_out = intersect(kind, _take(o32, col), _take(d32, ray), _take(c32, wid),
+                                    _take(h32, wid), cos32[wid], sin32[wid])
             t_in, t_out = t_in.astype(np.float64), t_out.astype(np.float64)
             porous = prims.porous[wid] & np.isfinite(t_in)
             if porous.any():  # foliage: some rays pass, the rest return from inside the crown
@@ -247,52 +252,62 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
             winner[ray[won]] = wid[won]
 
     # Surface properties of every return.
-    valid = np.isfinite(depth) & (depth > sensor.min_range_m) & (depth < max_r)
-    rays = np.flatnonzero(valid)
+    rays = np.flatnonzero(np.isfinite(depth) & (depth > sensor.min_range_m) & (depth < max_r))
     wr = winner[rays]
-    on_prim = wr >= 0
-    p_world = origin[rays // B] + depth[rays, None] * d[rays]
-    normal = n_ground[rays]
-    x, y = p_world[:, 0], p_world[:, 1]
-    refl = _GROUND_REFL[surface[rays]]
-    refl = np.where(scene.world.ground.marking(x, y) & (surface[rays] == ROAD), _MARKING_REFL,
-                    refl)
-    k_prim = np.flatnonzero(on_prim)
+    dr = _take(d, rays)
+    p_world = _take(origin, rays // B) + depth[rays, None] * dr
+    normal = _take(n_ground, rays)
+    surf = surface[rays]
+    refl = np.where(scene.world.ground.marking(p_world[:, 0], p_world[:, 1]) & (surf == ROAD),
+                    _MARKING_REFL, _GROUND_REFL[surf])
+    k_prim = np.flatnonzero(wr >= 0)
     for kind in (BOX, CYLINDER, ELLIPSOID):
         k = k_prim[prims.kind[wr[k_prim]] == kind]
         if len(k):
             w = wr[k]
-            normal[k] = normals(kind, p_world[k], prims.center[w], prims.half[w], prims.yaw[w])
+            nk = normals(kind, _take(p_world, k), _take(prims.center, w), _take(prims.half, w),
+                         prims.yaw[w])
+            for i in range(3):  # 1-D scatters: row scatters are slow in numpy 2.x
+                normal[k, i] = nk[:, i]
     refl[k_prim] = prims.refl[wr[k_prim]]
-    cos_inc = np.abs(np.sum(normal * d[rays], axis=1))
+    cos_inc = np.abs(normal[:, 0] * dr[:, 0] + normal[:, 1] * dr[:, 1] + normal[:, 2] * dr[:, 2])
     clean = refl * (0.25 + 0.75 * cos_inc)
     # Dark, grazing surfaces return only close by: detection range ~ sqrt(returned energy).
     r_detect = max_r * np.sqrt(np.clip(clean / 0.2, 0.02, 1.0))
     u = rng.random((2, len(rays)))
-    keep = (depth[rays] < r_detect * (0.85 + 0.3 * u[0])) & (u[1] >= sensor.dropout_prob)
-    rays, wr, p_world, clean = rays[keep], wr[keep], p_world[keep], clean[keep]
+    keep = np.flatnonzero((depth[rays] < r_detect * (0.85 + 0.3 * u[0])) &
+                          (u[1] >= sensor.dropout_prob))
+    rays, wr, clean = rays[keep], wr[keep], clean[keep]
+    p_world = _take(p_world, keep)
     n = len(rays)
     rng_noisy = depth[rays] + rng.normal(0.0, sensor.range_noise_m, n)
-    xyz = (scan.dir_sensor[rays] * rng_noisy[:, None]).astype(np.float32)
-    intensity = np.clip(clean + rng.normal(0.0, sensor.intensity_noise, n), 0, 1)
+    # Quantised like a driver's output: ~2 mm coordinates (1/512 m; range resolution of the
+    # real units is 2-4 mm) and 8-bit intensity. It also lets zstd shrink the logs by ~40 %.
+    xyz = (np.round(_take(scan.dir_sensor, rays) * rng_noisy[:, None] * 512.0) / 512.0
+           ).astype(np.float32)
+    intensity = np.round(255.0 * np.clip(clean + rng.normal(0.0, sensor.intensity_noise, n),
+                                         0, 1)) / 255.0
 
     # Ground truth: rigid velocity of the owning mover at the hit, in sensor axes at the stamp.
     owner = np.full(n, -1, np.int32)
-    velocity = np.zeros((n, 3))
+    velocity = np.zeros((n, 3), np.float32)
     hit = np.flatnonzero(wr >= 0)
     owner[hit] = prims.owner[wr[hit]]
     moving = hit[slice_of[wr[hit]] >= 0]
+    stamp = wfs[0]
     if len(moving):
         m = owner[moving] - mv.owner_offset
         u_s = slice_of[wr[moving]]
         v = np.stack([ms["vx"][m, u_s], ms["vy"][m, u_s], ms["vz"][m, u_s]], axis=1)
         c = np.stack([ms["x"][m, u_s], ms["y"][m, u_s], ms["z"][m, u_s]], axis=1)
-        velocity[moving] = rigid_velocity(v, ms["yaw_rate"][m, u_s], c, p_world[moving])
-    stamp = wfs[0]
-    velocity = velocity @ stamp[:3, :3]  # world -> sensor axes at the stamp (R^T v per row)
+        vm = rigid_velocity(v, ms["yaw_rate"][m, u_s], c, _take(p_world, moving))
+        r = stamp[:3, :3]  # world -> sensor axes at the stamp: R^T v per row
+        vs = vm[:, :1] * r[0] + vm[:, 1:2] * r[1] + vm[:, 2:3] * r[2]
+        for i in range(3):
+            velocity[moving, i] = vs[:, i]
     return SweepPoints(
         xyz=xyz, intensity=intensity.astype(np.float32),
         ring=(rays % B).astype(np.uint16),
         time_offset_ns=np.round(scan.fire_frac[rays // B] * sensor.period_ns).astype(np.uint32),
-        velocity=velocity.astype(np.float32), owner=owner, world_from_sensor=stamp,
+        velocity=velocity, owner=owner, world_from_sensor=stamp,
     )

@@ -38,7 +38,8 @@ class Prims:
         return len(self.kind)
 
     def take(self, idx) -> "Prims":
-        return Prims(*(getattr(self, f)[idx] for f in _FIELDS))
+        idx = np.flatnonzero(idx) if np.asarray(idx).dtype == bool else idx
+        return Prims(*(np.take(getattr(self, f), idx, axis=0) for f in _FIELDS))
 
     @staticmethod
     def concat(parts: list["Prims"]) -> "Prims":

@@ -62,6 +62,8 @@ def choose_crop(rng: np.random.Generator, grid: GridConfig, crop_m: float,
     movers = [s.boxes.center[np.hypot(*s.boxes.velocity.T) > dynamic_threshold_mps, :2]
               for s in samples]
     movers = np.concatenate(movers) if movers else np.zeros((0, 2))
+    movers = movers[((movers >= [grid.x_min_m, grid.y_min_m])
+                     & (movers <= [grid.x_max_m, grid.y_max_m])).all(axis=1)]
     if len(movers) and rng.random() < mover_prob:
         centre = movers[rng.integers(len(movers))] + rng.uniform(-half / 2, half / 2, 2)
     else:

@@ -137,9 +137,11 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     movers_by_t: dict[int, bytes] = {}
     if spec.ignore_unlabelled_movers:
         from readers.mcap_io import McapSource
+        from readers.pointcloud2 import parse_pointcloud2
 
         for _, _, msg in McapSource(log).iter_messages(topics=[POINTS_TOPIC]):
-            movers_by_t[msg.log_time] = msg.data
+            # Keyed by the header stamp, which is the LiDAR cloud's (and so the Sweep's) t_ns.
+            movers_by_t[parse_pointcloud2(msg.data).stamp_ns] = msg.data
 
     t_list, poses, counts, n_dropped_gt = [], [], [], 0
     col = None

@@ -186,6 +186,12 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     start = 0
     if state is not None:
         start = load_optimizer_state(state.optim, optimizer, scheduler)
+        # The schedule follows this call's config (a resumed run may extend `steps` and its drops):
+        # lr = lr0 * gamma ** (step // step_size), whatever the checkpoint's schedule was.
+        scheduler.step_size, scheduler.gamma = config.lr_step_steps, config.lr_gamma
+        scheduler.base_lrs = [config.lr for _ in optimizer.param_groups]
+        for group in optimizer.param_groups:
+            group["lr"] = config.lr * config.lr_gamma ** (start // config.lr_step_steps)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "train_config.json").write_text(json.dumps(config.to_dict(), indent=1))
     log_path = out_dir / "loss.jsonl"

@@ -1,0 +1,104 @@
+"""Seconds per training step of the lean AMDNet-RNN on this CPU (batch 4 x 5 sweeps, 32 m crops).
+
+    .venv/bin/python bench/bench_train_step.py [--threads 2] [--steps 8] [--batch 4] [--crop-m 32]
+        [--log SIM_OR_USER_LOG.mcap]
+
+Input: with `--log`, real training batches (log cache, augmentation, crops, labels) from that
+log; else the KITTI odometry sweeps in ../shared/data (about 124k points each; poses: a straight
+1 m/sweep drive, with one moving box as the label), cropped and augmented the same way. The
+printed ratio is data preparation (numpy: augment, crop, labels) over the optimiser step (torch:
+forward, backward, Adam), measured side by side on the same batches: it shows whether the data
+pipeline can keep up. Figures are medians over the timed steps after two warm-up steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.labels import LabelBoxes
+from workbench.model import AMDNet, ModelConfig
+from workbench.model.loss import amdnet_loss
+from workbench.train import TrainConfig
+from workbench.train.augment import SequenceSample, augment_sequence, random_augmentation
+from workbench.train.batch import choose_crop, make_batch
+
+KITTI = (Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-odometry-00" / "sequences"
+         / "00" / "velodyne")
+
+
+def _kitti_samples(T: int) -> list[SequenceSample]:
+    files = sorted(KITTI.glob("*.bin"))
+    if not files:
+        raise SystemExit(f"no KITTI sweeps under {KITTI}; pass --log")
+    clouds = [np.fromfile(f, np.float32).reshape(-1, 4) for f in files]
+    poses = np.tile(np.eye(4), (len(clouds), 1, 1))
+    poses[:, 0, 3] = np.arange(len(clouds)) * 1.0
+    box = LabelBoxes(np.array([[8.0, 3.0, -1.0]]), np.array([[4.0, 1.8, 1.5]]), np.zeros(1),
+                     np.array([[6.0, 0.0]]), np.zeros(1))
+    return [SequenceSample(tuple(clouds[s:s + T]), poses[s:s + T], box)
+            for s in range(len(clouds) - T + 1)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--crop-m", type=float, default=32.0)
+    ap.add_argument("--log", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    cfg = TrainConfig(batch_size=args.batch, crop_m=args.crop_m)
+    model_cfg = ModelConfig(intensity_scale=1.0)
+    model = AMDNet(model_cfg).train()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(0)
+
+    if args.log is not None:
+        from workbench.train.loop import _load_data
+
+        data = _load_data(cfg, model_cfg, [args.log], Path(tempfile.mkdtemp()))
+        draw = lambda: data.sample(rng, args.batch)  # noqa: E731
+        source = f"log {args.log.name}"
+    else:
+        pool = _kitti_samples(cfg.num_sweeps)
+        draw = lambda: [pool[i] for i in rng.integers(len(pool), size=args.batch)]  # noqa: E731
+        source = "KITTI sweeps"
+
+    prep, step, n_pts = [], [], []
+    for i in range(args.steps + 2):
+        t0 = time.perf_counter()
+        samples = [augment_sequence(s, *random_augmentation(rng, cfg.rotation_max_rad,
+                                                             (cfg.scale_min, cfg.scale_max)))
+                   for s in draw()]
+        crop = choose_crop(rng, model_cfg.grid, cfg.crop_m, samples, mover_prob=cfg.mover_crop_prob)
+        batch = make_batch(samples, crop)
+        t1 = time.perf_counter()
+        out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
+        loss = amdnet_loss(out, batch.labels).total
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        t2 = time.perf_counter()
+        if i >= 2:
+            prep.append(t1 - t0)
+            step.append(t2 - t1)
+            n_pts.append(sum(len(p) for p in batch.points) / (args.batch * len(batch.points)))
+    p, s = statistics.median(prep), statistics.median(step)
+    print(f"{source}, batch {args.batch} x {cfg.num_sweeps} sweeps, {cfg.crop_m:g} m crops "
+          f"({crop.H}x{crop.W} cells), {statistics.mean(n_pts):.0f} points/sweep in the crop, "
+          f"{args.threads} threads")
+    print(f"data prep {p:.3f} s   optimiser step {s:.3f} s   total {p + s:.3f} s/step")
+    print(f"ratio data prep / optimiser step: {p / s:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,309 @@
+"""Evaluate methods over logs: stream the sweeps, read their row-aligned ground truth, run every
+method on every sweep, accumulate per-point errors and time each method per sweep in the same run.
+
+Ground truth, per sweep (`readers.groundtruth`):
+- `/gt/points`, row-for-row with the LiDAR cloud of the same time (matched on the header stamp).
+  The readers drop non-finite and all-zero rows; the simulator and importers write none, and a
+  sweep whose row count differs from its ground truth's is a `DecodeError` (rows cannot be paired).
+- else `/gt/boxes`: points inside a box (grown by the AV2 devkit's 0.2 m) get the box velocity
+  (translation only), class and id; every other point is static; a box without velocity makes its
+  points unknown (not scored).
+"Road" (dropped by the without-road metrics) is the log's `is_ground` flag where it has one;
+otherwise it is estimated per sweep: the ground height of a 1 m BEV cell is the lowest point
+within the 3 x 3 cells around it (a min-z height map), and points less than `road_height_m`
+above it are road. Sweeps before `warmup_sweeps` (no previous sweep for ICP, no history for the
+model) and sweeps without ground truth are run but not scored.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from readers.groundtruth import BOXES_TOPIC, CLASSES, POINTS_TOPIC, boxes_from_json
+from workbench.errors import DecodeError, InputError, SourceNotFoundError
+from workbench.eval.baselines import EvalFrame, Method, PointGT
+from workbench.eval.metrics import FlowStats, MetricsConfig, point_flow, region_mask
+
+__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod",
+           "estimate_road", "evaluate", "gt_from_boxes"]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    warmup_sweeps: int = 1  # per log, run but not scored
+    max_sweeps: int | None = None  # per log, for quick runs
+    untwist: bool = True  # as the model is trained (DESIGN §1: sweeps are untwisted)
+    lidar_topic: str | None = None
+    points_topic: str = POINTS_TOPIC
+    boxes_topic: str = BOXES_TOPIC
+    ground_cell_m: float = 1.0  # estimated ground height map (logs without is_ground)
+
+
+@dataclass
+class MethodResult:
+    name: str
+    all: FlowStats  # every valid point in the region
+    no_road: FlowStats  # the same without road points
+    ms_per_sweep: list[float] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+    def timing(self) -> dict:
+        ms = np.asarray(self.ms_per_sweep)
+        if len(ms) == 0:
+            return {"sweeps": 0, "mean_ms": float("nan"), "median_ms": float("nan")}
+        return {"sweeps": int(len(ms)), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms))}
+
+
+@dataclass
+class LogReport:
+    path: str
+    sweeps: int = 0
+    scored: int = 0
+    points: int = 0  # scored points in the region (all)
+    gt_source: str = ""  # "points" or "boxes"
+    ground_source: str = ""  # "is_ground" or "estimated"
+
+
+@dataclass
+class EvalResult:
+    config: EvalConfig
+    methods: dict[str, MethodResult]
+    logs: list[LogReport]
+
+
+# ---- ground truth ------------------------------------------------------------------------------
+def _points_gt(data: bytes) -> tuple[int, PointGT]:
+    from readers.pointcloud2 import parse_pointcloud2, structured_view
+
+    h = parse_pointcloud2(data)
+    view = structured_view(data, h).reshape(-1)
+    names = view.dtype.names or ()
+    missing = [n for n in ("vx", "vy", "vz", "instance_id", "class_id") if n not in names]
+    if missing:
+        raise DecodeError(f"/gt/points has no fields {missing}; it has {list(names)}")
+    vel = np.stack([view["vx"], view["vy"], view["vz"]], axis=1).astype(np.float32)
+    valid = np.isfinite(vel).all(axis=1)
+    if "is_valid" in names:
+        valid &= view["is_valid"] != 0
+    cls = view["class_id"].astype(np.int64)
+    if len(cls) and cls.max() >= len(CLASSES):
+        raise DecodeError(f"/gt/points class_id {int(cls.max())} is not an index into CLASSES "
+                          f"(0..{len(CLASSES) - 1})")
+    ground = (view["is_ground"] != 0) if "is_ground" in names else None
+    gt = PointGT(vel, view["instance_id"].astype(np.int32), cls, valid, ground)
+    return h.stamp_ns, gt
+
+
+def gt_from_boxes(xyz: np.ndarray, boxes) -> PointGT:
+    """Per-point ground truth of a cloud (N, 3) from its `/gt/boxes` (`readers.groundtruth.Box`)."""
+    from readers.transforms import from_xyz_yaw
+    from workbench.importers.cuboid_gt import BOX_EXPANSION_M, Cuboids, points_in_boxes
+
+    n = len(xyz)
+    vel = np.zeros((n, 3), np.float32)
+    inst = np.full(n, -1, np.int32)
+    cls = np.zeros(n, np.int64)
+    valid = np.ones(n, bool)
+    if boxes:
+        unknown = sorted({b.cls for b in boxes} - set(CLASSES))
+        if unknown:
+            raise DecodeError(f"/gt/boxes classes {unknown} are not in CLASSES")
+        cuboids = Cuboids(
+            ids=np.array([b.id for b in boxes], np.int64),
+            ego_from_box=np.stack([from_xyz_yaw(*b.center, b.yaw) for b in boxes]),
+            size_m=np.stack([b.size for b in boxes]),
+            class_id=np.array([CLASSES.index(b.cls) for b in boxes], np.uint16))
+        box_of = points_in_boxes(xyz.astype(np.float64), cuboids, expand_m=BOX_EXPANSION_M)
+        inside = box_of >= 0
+        box_vel = np.array([b.velocity if b.velocity is not None else [np.nan] * 3 for b in boxes])
+        vel[inside] = box_vel[box_of[inside]]
+        inst[inside] = cuboids.ids[box_of[inside]]
+        cls[inside] = cuboids.class_id[box_of[inside]]
+        valid = np.isfinite(vel).all(axis=1)
+    return PointGT(vel, inst, cls, valid, None)
+
+
+class _GtStream:
+    """Ground truth of each sweep time from a log-time-ordered channel, read in lockstep."""
+
+    def __init__(self, path: Path, config: EvalConfig) -> None:
+        from readers.mcap_io import McapSource
+
+        source = McapSource(path)
+        topics = {c.topic for c in source.channels.values()}
+        self.kind = "points"
+        self._boxes: dict[int, list] = {}
+        self._iter: Iterator | None = None
+        self._head: tuple[int, PointGT] | None = None
+        if config.points_topic in topics:
+            self._iter = (_points_gt(m.data) for _, _, m in source.iter_messages([config.points_topic]))
+            return
+        for _, _, m in source.iter_messages([config.boxes_topic]):
+            t_ns, _, boxes = boxes_from_json(m.data)
+            self._boxes[t_ns] = boxes
+        if not self._boxes:
+            raise SourceNotFoundError(
+                f"{path}: no ground truth: expected messages on {config.points_topic!r} (per-point "
+                f"flow) or {config.boxes_topic!r} (boxes with velocity); the log has topics "
+                f"{sorted(topics)}")
+        self.kind = "boxes"
+
+    def get(self, t_ns: int, xyz: np.ndarray) -> PointGT | None:
+        if self.kind == "boxes":
+            boxes = self._boxes.get(t_ns)
+            return None if boxes is None else gt_from_boxes(xyz, boxes)
+        while self._iter is not None:
+            if self._head is None:
+                self._head = next(self._iter, None)
+                if self._head is None:
+                    self._iter = None
+                    return None
+            stamp, gt = self._head
+            if stamp > t_ns:
+                return None
+            self._head = None
+            if stamp == t_ns:
+                return gt
+        return None
+
+
+def estimate_road(xyz: np.ndarray, road_height_m: float, cell_m: float = 1.0) -> np.ndarray:
+    """(N, 3) sensor-frame points -> (N,) bool "road": less than `road_height_m` above a min-z
+    height map (per `cell_m` cell, the lowest point within its 3 x 3 neighbourhood)."""
+    from scipy.ndimage import minimum_filter
+
+    if len(xyz) == 0:
+        return np.zeros(0, bool)
+    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    H, W = ij.max(axis=0) + 1
+    height = np.full(H * W, np.inf)
+    np.minimum.at(height, ij[:, 0] * W + ij[:, 1], xyz[:, 2].astype(np.float64))
+    # A cell that only saw an object (a roof, a wall's top) borrows the ground seen next to it.
+    height = minimum_filter(height.reshape(H, W), size=3, mode="nearest")
+    return xyz[:, 2] - height[ij[:, 0], ij[:, 1]] < road_height_m
+
+
+# ---- the model as a method ---------------------------------------------------------------------
+class ModelMethod:
+    """An AMDNet checkpoint streamed with `MotionStream`; the grid's velocity is read back at the
+    points (`cell_values_at`). Every sweep of a log is fed, so the state is as in deployment."""
+
+    def __init__(self, name: str, model, meta: dict | None = None, device: str = "cpu") -> None:
+        from workbench.model import MotionStream
+
+        self.name = name
+        self.meta = dict(meta or {})
+        self._stream = MotionStream(model, device=device)
+        self._cols: list[int] | None = None
+
+    @classmethod
+    def from_checkpoint(cls, name: str, path: str | os.PathLike, device: str = "cpu") -> "ModelMethod":
+        from workbench.model import checkpoint_sha256, load_checkpoint
+
+        model, meta = load_checkpoint(path, device=device)
+        return cls(name, model, {"checkpoint": str(path), "sha256": checkpoint_sha256(path),
+                                 "variant": model.config.variant.value}, device)
+
+    def reset(self) -> None:
+        self._stream.reset()
+        self._cols = None
+
+    def predict(self, frame: EvalFrame) -> np.ndarray:
+        from workbench.grid import cell_values_at
+
+        sw = frame.sweep
+        if self._cols is None:
+            want = self._stream.config.point_features
+            missing = [f for f in want if f not in sw.fields]
+            if missing:
+                raise InputError(f"model {self.name!r} needs point fields {list(want)}; the cloud "
+                                 f"has {list(sw.fields)} (missing {missing})")
+            self._cols = [sw.fields.index(f) for f in want]
+        result = self._stream.step(np.ascontiguousarray(sw.points[:, self._cols]),
+                                   sw.world_from_sensor, int(sw.t_ns))
+        return cell_values_at(self._stream.grid, result.velocity, sw.xyz[:, :2])
+
+
+# ---- the loop ----------------------------------------------------------------------------------
+def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
+             config: EvalConfig = EvalConfig(),
+             on_sweep: Callable[[str, int], None] | None = None) -> EvalResult:
+    """Run every method over every log and return their accumulated statistics and timings."""
+    from readers import open_log
+
+    if not methods:
+        raise InputError("evaluate needs at least one method")
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names):
+        raise InputError(f"method names must be unique, got {names}")
+    if not logs:
+        raise InputError("evaluate needs at least one log")
+    results = {m.name: MethodResult(m.name, FlowStats(config.metrics), FlowStats(config.metrics),
+                                    meta=dict(getattr(m, "meta", {}))) for m in methods}
+    reports = []
+    period = config.metrics.period_s
+    for log_path in logs:
+        log_path = Path(log_path)
+        if not log_path.is_file():
+            raise SourceNotFoundError(f"log {log_path} does not exist")
+        report = LogReport(str(log_path))
+        gt_stream = _GtStream(log_path, config)
+        report.gt_source = gt_stream.kind
+        for m in methods:
+            m.reset()
+        previous = None
+        log = open_log(log_path, lidar_topic=config.lidar_topic, untwist=config.untwist)
+        for sweep in log.sweeps():
+            if config.max_sweeps is not None and report.sweeps >= config.max_sweeps:
+                break
+            gt = gt_stream.get(sweep.t_ns, sweep.xyz)
+            if gt is not None and len(gt) != len(sweep):
+                raise DecodeError(
+                    f"{log_path}: {config.points_topic} at t={sweep.t_ns} ns has {len(gt)} rows but "
+                    f"the LiDAR cloud has {len(sweep)} (the reader dropped "
+                    f"{sweep.meta.get('dropped', 0)} non-finite or all-zero returns); ground truth "
+                    "must be row-aligned with a cloud that has no such rows")
+            scored = gt is not None and report.sweeps >= config.warmup_sweeps
+            frame = EvalFrame(sweep, previous, gt)
+            if scored:
+                mask = gt.valid & region_mask(sweep.xyz, config.metrics)
+                road = gt.ground
+                if road is None:
+                    road = estimate_road(sweep.xyz, config.metrics.road_height_m, config.ground_cell_m)
+                    report.ground_source = "estimated"
+                else:
+                    report.ground_source = "is_ground"
+                keep = mask & ~road
+                gt_flow = point_flow(gt.velocity, period)
+            for m in methods:
+                t0 = time.perf_counter()
+                v = m.predict(frame)
+                ms = (time.perf_counter() - t0) * 1e3
+                if not scored:
+                    continue
+                v = np.asarray(v)
+                if v.shape != (len(sweep), 2):
+                    raise InputError(f"method {m.name!r} returned shape {v.shape}; expected "
+                                     f"({len(sweep)}, 2)")
+                res = results[m.name]
+                res.ms_per_sweep.append(ms)
+                pred_flow = point_flow(v, period)
+                res.all.add(pred_flow[mask], gt_flow[mask], gt.class_id[mask], gt.instance_id[mask])
+                res.no_road.add(pred_flow[keep], gt_flow[keep], gt.class_id[keep], gt.instance_id[keep])
+            if scored:
+                report.scored += 1
+                report.points += int(mask.sum())
+            report.sweeps += 1
+            previous = sweep
+            if on_sweep is not None:
+                on_sweep(str(log_path), report.sweeps)
+        reports.append(report)
+    return EvalResult(config, results, reports)
