@@ -40,7 +40,7 @@ from readers.discovery import (Candidates, find_candidates, list_channels, selec
 from readers.framegraph import FrameGraph
 from readers.mcap_io import LogHealth, McapSource
 from readers.posetrack import DEFAULT_TOLERANCE_NS
-from readers.poses import BODY, PoseMessageReader, PoseSource, clean_frame
+from readers.poses import BODY, PoseKind, PoseMessageReader, PoseSource, clean_frame
 from readers.sweep import TIME_FIELD, Sweep
 from readers.untwist import untwist_points
 from workbench.errors import DecodeError, PoseError, WorkbenchError
@@ -64,11 +64,12 @@ class SkipReport:
 
     missing_pose: int = 0
     empty: int = 0
+    undecodable: int = 0  # only counted by `Log.records()`; `sweeps()` raises instead
     examples: list[str] = field(default_factory=list)  # the first few reasons
 
     @property
     def total(self) -> int:
-        return self.missing_pose + self.empty
+        return self.missing_pose + self.empty + self.undecodable
 
     def _add(self, kind: str, reason: str) -> None:
         setattr(self, kind, getattr(self, kind) + 1)
@@ -101,7 +102,10 @@ def open_log(
     channels = list_channels(source)
     cands = find_candidates(channels, decoders)
     lidar = select_lidar(source.path, channels, cands, decoders, lidar_topic)
-    poses = select_pose_source(source.path, channels, cands, pose_source)
+    if pose_source == "none":
+        poses = PoseSource(PoseKind.NONE, "none", ())
+    else:
+        poses = select_pose_source(source.path, channels, cands, pose_source)
     decoder = find_decoder(lidar.schema_encoding, lidar.schema_name, decoders)
     assert decoder is not None
     return Log(source, lidar.topic, decoder, poses, cands, world_frame=world_frame,
@@ -141,6 +145,21 @@ class Log:
     # -- the stream --------------------------------------------------------------------------
     def sweeps(self) -> Iterator[Sweep]:
         """Sweeps in log-time order, each with `world_from_sensor` at its `t_ns`."""
+        for item in self._stream(everything=False):
+            if isinstance(item, Sweep):
+                yield item
+
+    def records(self) -> Iterator[Sweep | tuple]:
+        """Every message of the log, once: a `Sweep` for each LiDAR cloud that became one (its
+        original record in `sweep.meta["record"]`), and the raw `(schema, channel, message)` for
+        everything else, including clouds outside the time range or skipped (missing pose, empty,
+        undecodable: counted in `skipped`). Roughly log-time order: a cloud is yielded once its
+        pose has settled, so it may come after later pose messages. For annotate, which copies
+        every input record and reads the log once.
+        """
+        yield from self._stream(everything=True)
+
+    def _stream(self, everything: bool) -> Iterator[Sweep | tuple]:
         self.skipped = SkipReport()
         graph = FrameGraph(self._tolerance)
         reader = PoseMessageReader()
@@ -157,19 +176,28 @@ class Log:
                 reader.add(graph, schema, channel, message)
                 self._seen_static.add(channel.topic)
         pending: deque[_Pending] = deque()
-        records = self._source.iter_messages(
-            sorted(pose_topics | {self.lidar_topic}),
-            start_ns=None if start is None else start - _POSE_MARGIN_NS,
-            end_ns=None if end is None else end + _POSE_MARGIN_NS)
+        if everything:
+            records = self._source.iter_messages()
+        else:
+            records = self._source.iter_messages(
+                sorted(pose_topics | {self.lidar_topic}),
+                start_ns=None if start is None else start - _POSE_MARGIN_NS,
+                end_ns=None if end is None else end + _POSE_MARGIN_NS)
         for record in prefetch(records):
             schema, channel, message = record
             now = message.log_time
             if channel.topic == self.lidar_topic:
                 if (start is None or now >= start) and (end is None or now < end):
                     pending.append(self._decode(record))
-            else:
+                elif everything:
+                    yield record
+            elif channel.topic in pose_topics:
                 reader.add(graph, schema, channel, message)
                 self._seen_static.add(channel.topic)
+                if everything:
+                    yield record
+            elif everything:
+                yield record
             while pending:
                 head = pending[0]
                 forced = (now - head.record[2].log_time > self._lookahead
@@ -177,13 +205,22 @@ class Log:
                 if not (forced or self._settled(head, graph)):
                     break
                 pending.popleft()
-                sweep = self._resolve(head, graph, forced)
-                if sweep is not None:
-                    yield sweep
+                yield from self._emit(head, graph, forced, everything)
         while pending:
-            sweep = self._resolve(pending.popleft(), graph, True)
-            if sweep is not None:
-                yield sweep
+            yield from self._emit(pending.popleft(), graph, True, everything)
+
+    def _emit(self, item: _Pending, graph: FrameGraph, forced: bool,
+              everything: bool) -> Iterator[Sweep | tuple]:
+        if everything and item.error is not None:
+            warnings.warn(f"skipping undecodable sweep: {item.error}", stacklevel=3)
+            self.skipped._add("undecodable", str(item.error))
+            yield item.record
+            return
+        sweep = self._resolve(item, graph, forced)
+        if sweep is not None:
+            yield sweep
+        elif everything:
+            yield item.record
 
     def _decode(self, record) -> _Pending:
         schema, channel, message = record
@@ -219,7 +256,7 @@ class Log:
         return self.world_frame
 
     def _settled(self, item: _Pending, graph: FrameGraph) -> bool:
-        if item.cloud is None:
+        if item.cloud is None or self.pose_source.kind is PoseKind.NONE:
             return True
         frame = clean_frame(item.cloud.frame_id)
         self._tie_body(graph, frame, False)
@@ -244,12 +281,15 @@ class Log:
         try:
             if not frame:
                 raise PoseError("the cloud has an empty frame_id")
-            self._tie_body(graph, frame, forced)
-            world = self._world(graph, frame)
-            extra = cloud.frame_from_cloud if cloud.frame_from_cloud is not None else np.eye(4)
-            world_from_sensor = graph.lookup(world, frame, t, forced=forced) @ extra
             points, untwisted = cloud.points, False
-            if self._untwist and TIME_FIELD in cloud.fields:
+            if self.pose_source.kind is PoseKind.NONE:
+                world_from_sensor = np.eye(4)
+            else:
+                self._tie_body(graph, frame, forced)
+                world = self._world(graph, frame)
+                extra = cloud.frame_from_cloud if cloud.frame_from_cloud is not None else np.eye(4)
+                world_from_sensor = graph.lookup(world, frame, t, forced=forced) @ extra
+            if self._untwist and TIME_FIELD in cloud.fields and self.pose_source.kind is not PoseKind.NONE:
                 points = untwist_points(
                     points, cloud.fields, t,
                     lambda times: graph.lookup(world, frame, times, forced=forced) @ extra)

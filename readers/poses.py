@@ -37,6 +37,7 @@ class PoseKind(enum.Enum):
     ODOMETRY = "odometry"
     POSE_STAMPED = "pose_stamped"
     POSE_IN_FRAME = "pose_in_frame"
+    NONE = "none"  # no ego motion: every sweep gets the identity pose (`pose_source="none"`)
 
 
 _ROS_TF = ("ros2msg", "tf2_msgs/msg/TFMessage")

@@ -86,8 +86,12 @@ class LogWriter:
     """An MCAP writer with schema helpers for ROS 2 (cdr), protobuf and JSON channels.
 
     Use as a context manager; the file appears at `path` only when the block exits cleanly.
-    `flush_chunk()` ends the current chunk, so callers can keep large messages out of the
-    chunks that hold small ones.
+    `flush_chunk()` ends the current chunk. With `separate_large_bytes` set, messages are
+    buffered in lanes: each channel whose first message is at least that large gets a lane of its
+    own, all other channels share one, and a lane is written out as its own chunk(s) when it holds
+    `chunk_size` bytes. So large messages never share chunks with small ones, and reading one
+    small topic does not decompress point clouds. Buffered memory is at most about
+    `chunk_size` per lane.
     """
 
     def __init__(
@@ -100,6 +104,7 @@ class LogWriter:
         overwrite: bool = False,
         protect: tuple = (),
         library: str = "",
+        separate_large_bytes: int | None = None,
     ) -> None:
         from workbench import __version__
 
@@ -116,6 +121,10 @@ class LogWriter:
         self._channel_schema: dict[str, tuple[str, str]] = {}
         self._encoders: dict[int, Any] = {}
         self._sequence: dict[int, int] = {}
+        self._large = separate_large_bytes
+        self._lane_of: dict[int, int] = {}  # channel id -> lane (0 = the shared small lane)
+        self._lanes: dict[int, list] = {}
+        self._lane_bytes: dict[int, int] = {}
 
     # -- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> "LogWriter":
@@ -134,6 +143,8 @@ class LogWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
             if exc_type is None:
+                for lane in list(self._lanes):
+                    self._flush_lane(lane)
                 self.mcap.finish()
         finally:
             self._stream.close()
@@ -211,6 +222,16 @@ class LogWriter:
         if sequence is None:
             sequence = self._sequence.get(channel_id, 0)
             self._sequence[channel_id] = sequence + 1
+        if self._large is not None:
+            lane = self._lane_of.setdefault(channel_id,
+                                            channel_id if len(data) >= self._large else 0)
+            self._lanes.setdefault(lane, []).append(
+                (channel_id, int(log_time_ns), data,
+                 int(log_time_ns if publish_time_ns is None else publish_time_ns), sequence))
+            self._lane_bytes[lane] = self._lane_bytes.get(lane, 0) + len(data)
+            if self._lane_bytes[lane] >= self._chunk_size:
+                self._flush_lane(lane)
+            return
         self.mcap.add_message(
             channel_id=channel_id,
             log_time=int(log_time_ns),
@@ -218,6 +239,17 @@ class LogWriter:
             publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
             sequence=sequence,
         )
+
+    def _flush_lane(self, lane: int) -> None:
+        msgs = self._lanes.pop(lane, [])
+        self._lane_bytes.pop(lane, None)
+        if not msgs:
+            return
+        self.mcap.flush()  # whatever the builder holds is not this lane's
+        for channel_id, log_time, data, publish_time, sequence in msgs:
+            self.mcap.add_message(channel_id=channel_id, log_time=log_time, data=data,
+                                  publish_time=publish_time, sequence=sequence)
+        self.mcap.flush()
 
     def write_ros2(self, topic: str, datatype: str, message: dict, log_time_ns: int, **kw) -> None:
         cid = self.ros2_channel(topic, datatype)

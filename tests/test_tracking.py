@@ -230,7 +230,8 @@ def test_track_boxes_gives_detector_boxes_velocities():
 def test_smoothing_beats_the_forward_filter():
     """The RTS-smoothed velocities are better than the forward filter's, most of all at a track's start."""
     frames, truth = _detector_log()
-    smoothed, filtered = track_boxes(frames), track_boxes(frames, smooth=False)
+    every = dict(max_velocity_std_mps=np.inf)  # compare on every box, uncertain ones included
+    smoothed, filtered = track_boxes(frames, **every), track_boxes(frames, smooth=False, **every)
     assert _velocity_rms(filtered, truth, first_frame=20) < 0.3
     assert _velocity_rms(smoothed, truth) < 0.5 * _velocity_rms(filtered, truth)
 
@@ -241,9 +242,34 @@ def test_track_boxes_drops_unconfirmed_boxes_or_keeps_them_without_velocity():
     ghost = Box(id=7, cls="car", center=np.array([-20.0, 20.0, 0.0]), size=SIZE, yaw=0.0)
     frames[4] = (frames[4][0], frames[4][1], frames[4][2] + [ghost])
     assert len(track_boxes(frames)[4]) == 2
-    kept = track_boxes(frames, keep_unconfirmed=True)[4]
+    kept = track_boxes(frames, keep_unknown=True)[4]
     assert len(kept) == 3 and kept[2].velocity is None
     np.testing.assert_allclose(kept[2].center, ghost.center)
+
+
+def test_track_boxes_leaves_short_tracks_without_velocity():
+    """A car seen for only 4 frames is confirmed, but its velocity is too uncertain to label."""
+    pose = np.eye(4)
+    frames = [(k * DT_NS, pose, [Box(0, "car", np.array([10.0 + 0.5 * k, 0.0, 0.0]), SIZE, 0.0)])
+              for k in range(4)]
+    assert track_boxes(frames) == [[], [], [], []]
+    kept = track_boxes(frames, keep_unknown=True)
+    assert [len(b) for b in kept] == [1, 1, 1, 1] and all(b[0].velocity is None for b in kept)
+    long = track_boxes(frames + [(k * DT_NS, pose, [Box(0, "car", np.array([10.0 + 0.5 * k, 0.0, 0.0]), SIZE, 0.0)])
+                                 for k in range(4, 30)])
+    assert all(len(b) == 1 for b in long)
+    np.testing.assert_allclose(long[0][0].velocity, [5.0, 0.0, 0.0], atol=0.05)
+
+
+def test_track_boxes_undoes_heading_flips():
+    """A detection whose yaw flipped by pi comes back with the track's heading."""
+    pose = _ego_pose(3)
+    frames = []
+    for k in range(20):
+        yaw = np.pi / 2 + (np.pi if k == 10 else 0.0)  # driving towards +y in sensor axes
+        frames.append((k * DT_NS, pose, [Box(0, "car", np.array([10.0, 0.6 * k, 0.0]), SIZE, yaw)]))
+    yaws = np.array([b[0].yaw for b in track_boxes(frames)])
+    np.testing.assert_allclose(np.cos(yaws - np.pi / 2), 1.0, atol=1e-9)
 
 
 def _read_gt(path):
@@ -261,8 +287,51 @@ def _read_gt(path):
 
 
 def test_track_boxes_on_a_simulated_log(tmp_path):
-    """Tracking a simulated log's /gt/detections recovers the true /gt/boxes velocities."""
-    sim = pytest.importorskip("workbench.sim", reason="the simulator (workbench/sim/) has not landed yet")
+    """Tracking a simulated log's /gt/detections recovers the true /gt/boxes velocities.
+
+    The simulated detector has 0.1 m + 0.003 m/m position noise (~0.25 m at 50 m), misses 10 % of
+    objects and heading-flips some; its cars brake at up to ~4 m/s^2, which a constant-velocity
+    model lags. Compared inside the default 80 m x 80 m label grid (what training uses), 8 s demo
+    logs (seeds 3 and 4) measured 0.29 / 0.24 m/s RMS on movers, 0.15 / 0.11 m/s on parked cars
+    and pedestrians standing still, 0.09 m/s median; the bounds leave room for that spread.
+    """
+    sim = pytest.importorskip("workbench.sim", reason="the simulator (workbench/sim/) is not importable")
     if not hasattr(sim, "simulate_log"):
-        pytest.skip("workbench.sim has no simulate_log yet")
-    pytest.skip("simulator landed: wire this test to its API")
+        pytest.skip("workbench.sim has no simulate_log")
+    path = tmp_path / "sim.mcap"
+    sim.simulate_log(sim.preset_config("demo", seed=3, duration_s=8.0,
+                                       sensor=sim.sensor_preset("vlp32c", columns=360)), path)
+    poses, dets, gts = _read_gt(path)
+    ts = sorted(poses)
+    out = track_boxes([(t, poses[t], dets.get(t, [])) for t in ts])
+
+    errors, speeds, gt_of_track = [], [], {}
+    for t, boxes in zip(ts, out):
+        gt = [b for b in gts[t] if b.cls in ("car", "parked_car", "pedestrian")]
+        centres = np.array([g.center[:2] for g in gt]).reshape(-1, 2)
+        for box in boxes:
+            if np.abs(box.center[:2]).max() >= 40.0:  # outside the default label grid
+                continue
+            dist = np.hypot(*(centres - box.center[:2]).T)
+            i = int(np.argmin(dist))
+            assert dist[i] < 1.5, "a confirmed track with a velocity is a real object"
+            errors.append(np.linalg.norm(box.velocity[:2] - gt[i].velocity[:2]))
+            speeds.append(np.hypot(*gt[i].velocity[:2]))
+            gt_of_track.setdefault(box.id, []).append(gt[i].id)
+    errors, speeds = np.array(errors), np.array(speeds)
+    moving = speeds > 0.5
+    assert moving.sum() > 100 and (~moving).sum() > 100
+    assert np.sqrt(np.mean(errors[moving] ** 2)) < 0.45
+    assert np.sqrt(np.mean(errors[~moving] ** 2)) < 0.3
+    assert np.median(errors) < 0.15
+    # Nearly every in-grid detection of a real object gets a velocity (the rest: short tracks).
+    n_real = 0
+    for t in ts:
+        centres = np.array([g.center[:2] for g in gts[t]]).reshape(-1, 2)
+        for d in dets.get(t, []):
+            if np.abs(d.center[:2]).max() < 40.0 and np.hypot(*(centres - d.center[:2]).T).min() < 1.5:
+                n_real += 1
+    assert len(errors) > 0.9 * n_real
+    # Each track follows one object (a swap would mix ground-truth ids).
+    pure = sum(max(np.bincount(ids)) for ids in gt_of_track.values()) / len(errors)
+    assert pure > 0.97

@@ -58,6 +58,51 @@ def info_cmd(
         render(info)
 
 
+@app.command("annotate")
+def annotate_cmd(
+    log: Path = typer.Argument(..., help="The input MCAP log (never modified)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default LOG.motion.mcap)."),
+    rrd: Optional[Path] = typer.Option(None, "--rrd", help="Also write a rerun recording."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint (default: shipped)."),
+    lidar_topic: Optional[str] = typer.Option(None, "--lidar-topic", help="LiDAR topic (auto)."),
+    pose_source: Optional[str] = typer.Option(None, "--pose-source", help="'tf' or a pose topic (auto)."),
+    start: Optional[float] = typer.Option(None, "--start", help="Seconds after the log start."),
+    end: Optional[float] = typer.Option(None, "--end", help="Seconds after the log start."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
+    no_ego_motion: bool = typer.Option(False, "--no-ego-motion",
+                                       help="Annotate a log without poses (identity warps)."),
+    no_untwist: bool = typer.Option(False, "--no-untwist", help="Do not de-skew sweeps."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    json_summary: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+):
+    """Write LOG.motion.mcap: every input record plus velocity grids, objects and tracks.
+
+    Exit code 0 when the whole log was read, 3 when it was damaged (annotated as far as it
+    could be read; the summary says what was lost), 2 on an error."""
+    from workbench.annotate import AnnotateConfig, annotate_log
+    from workbench.outputs import Encoding
+    from workbench.progress import annotate_progress, print_annotate_summary
+
+    try:
+        enc = Encoding(encoding)
+    except ValueError:
+        raise typer.BadParameter(f"--encoding must be foxglove or ros2, got {encoding!r}")
+    config = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, start_s=start,
+                            end_s=end, untwist=not no_untwist, no_ego_motion=no_ego_motion,
+                            encoding=enc, device=device)
+    with annotate_progress(enabled=not quiet and not json_summary) as progress:
+        summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
+                               rrd_path=rrd, progress=progress)
+    if json_summary:
+        typer.echo(summary.to_json())
+    else:
+        print_annotate_summary(summary)
+    if not summary.health_ok:
+        raise typer.Exit(code=3)
+
+
 @app.command("view")
 def view_cmd(
     path: Path = typer.Argument(..., help="A .rrd recording or an annotated .motion.mcap."),
@@ -109,7 +154,7 @@ def train_cmd(
     intensity_scale: float = typer.Option(
         255.0, "--intensity-scale",
         help="Raw intensity divided by this is the model input (1 for [0, 1] reflectance, as the "
-             "simulator writes; 255 for 8-bit). Ignored on --resume (the checkpoint's config)."),
+             "simulator writes; 255 for 8-bit). A resumed run must keep its value."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -124,7 +169,7 @@ def train_cmd(
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir),
     )
-    model_config = None if resume else ModelConfig(intensity_scale=intensity_scale)
+    model_config = ModelConfig(intensity_scale=intensity_scale)
     r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet)
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")

@@ -339,18 +339,23 @@ def track_boxes(
     config: TrackerConfig = TrackerConfig(),
     *,
     smooth: bool = True,
-    keep_unconfirmed: bool = False,
+    max_velocity_std_mps: float = 0.5,
+    keep_unknown: bool = False,
 ) -> list[list[Box]]:
     """Give a detector's boxes velocities: track them, then read each box's track state.
 
     `frames`: (t_ns, world_from_sensor 4x4, boxes in that sensor frame) in time order. Returns, per
-    frame, the boxes of confirmed tracks with `id` = the track id, `velocity` (vx, vy, 0) m/s over
-    the ground in that frame's sensor axes, and the box centre's x, y from the track state (z,
-    size, yaw, class and score stay the detection's). This is offline labelling, so by default the
-    track states are Rauch-Tung-Striebel smoothed (forward filter + backward pass): a track's first
-    frames then get velocities as good as its middle ones, instead of a two-frame difference.
-    Boxes of tracks that never get confirmed are dropped, or kept with `velocity=None` (unknown)
-    when `keep_unconfirmed`.
+    frame, boxes with `id` = the track id, `velocity` (vx, vy, 0) m/s over the ground in that
+    frame's sensor axes, the centre's x, y from the track state, and z, size, class and score
+    from the detection. The yaw is the detection's, turned by pi where it disagrees with the
+    track's heading (a detector's heading flips would otherwise read as huge yaw rates).
+    This is offline labelling, so by default the track states are Rauch-Tung-Striebel smoothed
+    (forward filter + backward pass): a track's first frames get velocities as good as its middle
+    ones instead of a two-frame difference.
+    A box's velocity is unknown when its track never gets confirmed or when the (smoothed)
+    velocity std exceeds `max_velocity_std_mps` on either axis (short tracks): such boxes are
+    dropped, or kept with `velocity=None` when `keep_unknown`, so that a caller can ignore their
+    cells rather than call them static.
     """
     tracker = Tracker(config, keep_history=True)
     poses, inputs = [], []
@@ -363,31 +368,42 @@ def track_boxes(
     smoother = KalmanFilter(dim_x=4, dim_z=2)
     for tr in tracker.all_tracks():
         steps, dets, xs, Ps, Fs, Qs = zip(*tr.history)
-        if not tr.confirmed:
-            if keep_unconfirmed:
-                for step, di in zip(steps, dets):
-                    if di >= 0:
-                        out[step][di] = _replace_box(inputs[step][di], tr.track_id, None, None)
-            continue
-        x = np.stack(xs)  # (n, 4) world (x, y, vx, vy)
+        x, P = np.stack(xs), np.stack(Ps)  # (n, 4) world (x, y, vx, vy), (n, 4, 4)
         if smooth and len(x) > 1:
-            x = smoother.rts_smoother(x, np.stack(Ps), Fs=list(Fs), Qs=list(Qs))[0]
+            x, P = smoother.rts_smoother(x, P, Fs=list(Fs), Qs=list(Qs))[:2]
+        known = tr.confirmed & (np.sqrt(np.maximum(P[:, 2, 2], P[:, 3, 3])) <= max_velocity_std_mps)
+        heading = None
         for k, (step, di) in enumerate(zip(steps, dets)):
-            if di < 0:
+            if di < 0 or not (known[k] or keep_unknown):
                 continue
-            sensor_from_world = invert(poses[step])
-            R = sensor_from_world[:3, :3]
             box = inputs[step][di]
-            centre_w = poses[step][:3, :3] @ np.asarray(box.center, np.float64) + poses[step][:3, 3]
+            world_from_sensor = poses[step]
+            sensor_from_world = invert(world_from_sensor)
+            R = sensor_from_world[:3, :3]
+            yaw_w = float(box.yaw) + _yaw_of_rotation(world_from_sensor)
+            speed = float(np.hypot(x[k, 2], x[k, 3]))
+            if speed > config.min_speed_mps:
+                heading = float(np.arctan2(x[k, 3], x[k, 2]))
+            if heading is not None and np.cos(yaw_w - heading) < 0:
+                yaw_w += np.pi
+            if speed <= config.min_speed_mps:
+                heading = yaw_w  # standing still: keep the previous box's heading
+            yaw = float(np.angle(np.exp(1j * (yaw_w - _yaw_of_rotation(world_from_sensor)))))
+            if not known[k]:
+                out[step][di] = _replace_box(box, tr.track_id, np.asarray(box.center, np.float64), yaw, None)
+                continue
+            centre_w = world_from_sensor[:3, :3] @ np.asarray(box.center, np.float64) + world_from_sensor[:3, 3]
             centre_w[:2] = x[k, :2]
-            centre = R @ centre_w + sensor_from_world[:3, 3]
             v = R @ np.array([x[k, 2], x[k, 3], 0.0])
             v[2] = 0.0  # vertical velocity is not estimated (DESIGN.md §1)
-            out[step][di] = _replace_box(box, tr.track_id, centre, v)
+            out[step][di] = _replace_box(box, tr.track_id, R @ centre_w + sensor_from_world[:3, 3], yaw, v)
     return [[frame[di] for di in sorted(frame)] for frame in out]
 
 
-def _replace_box(box: Box, track_id: int, centre: np.ndarray | None, velocity: np.ndarray | None) -> Box:
-    return Box(id=track_id, cls=box.cls,
-               center=np.asarray(box.center, np.float64) if centre is None else centre,
-               size=np.asarray(box.size, np.float64), yaw=box.yaw, velocity=velocity, score=box.score)
+def _yaw_of_rotation(pose: np.ndarray) -> float:
+    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+
+
+def _replace_box(box: Box, track_id: int, centre: np.ndarray, yaw: float, velocity: np.ndarray | None) -> Box:
+    return Box(id=track_id, cls=box.cls, center=centre, size=np.asarray(box.size, np.float64),
+               yaw=yaw, velocity=velocity, score=box.score)

@@ -15,7 +15,7 @@ ground truth) and returns the (N, 2) velocity in m/s of each point (sensor axes,
   the floor that a perfect grid predictor reaches, i.e. the error of the discretisation alone.
 
 ICP is a small vectorised scipy cKDTree implementation (Besl-McKay point-to-point with a Kabsch
-step and a correspondence distance cap). open3d was not used: its wheel pulls in ~40 packages
+step and a correspondence distance cap), estimated on a random subset of the non-ground points. open3d was not used: its wheel pulls in ~40 packages
 (dash, flask, ipython, plotly, ...) that this project does not otherwise need.
 """
 
@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 from readers import Sweep
 from readers.transforms import transform_points
 from workbench.errors import InputError
+from workbench.eval.metrics import estimate_road
 from workbench.grid import GridConfig, cell_values_at, curr_from_prev, metric_to_cell
 
 __all__ = [
@@ -103,6 +104,11 @@ class IcpConfig:
     sample_points: int = 20_000  # random subset of each cloud used to estimate the transform
     max_range_m: float = 60.0  # points farther from the sensor are not used to estimate it
     max_match_m: float = 3.0  # ICP-pointwise: beyond this a point has no match (flow 0)
+    # Ground returns are left out of the estimate: their rings move with the sensor, and
+    # point-to-point matching of ring to ring pulls the alignment back to "the ego did not move"
+    # (on the Argoverse 2 pair it cancels the ego's 0.066 m exactly). Ground = less than this
+    # above the min-z height map (`metrics.estimate_road`).
+    ground_clearance_m: float = 0.3
     seed: int = 0
 
 
@@ -152,6 +158,8 @@ def icp(source: np.ndarray, target: np.ndarray, config: IcpConfig = IcpConfig(),
 
 def _sample(xyz: np.ndarray, config: IcpConfig, rng: np.random.Generator) -> np.ndarray:
     near = xyz[np.linalg.norm(xyz[:, :2], axis=1) <= config.max_range_m]
+    if config.ground_clearance_m > 0:
+        near = near[~estimate_road(near, config.ground_clearance_m)]
     if len(near) > config.sample_points:
         near = near[rng.choice(len(near), config.sample_points, replace=False)]
     return near.astype(np.float64)

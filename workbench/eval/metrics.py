@@ -40,6 +40,7 @@ __all__ = [
     "point_flow",
     "endpoint_error",
     "region_mask",
+    "estimate_road",
     "class_group",
 ]
 
@@ -101,6 +102,23 @@ def region_mask(xy: np.ndarray, config: MetricsConfig) -> np.ndarray:
     (x0, x1), (y0, y1) = config.x_range_m, config.y_range_m
     x, y = xy[:, 0], xy[:, 1]
     return (x > x0) & (x < x1) & (y > y0) & (y < y1)
+
+
+def estimate_road(xyz: np.ndarray, road_height_m: float, cell_m: float = 1.0) -> np.ndarray:
+    """(N, 3) sensor-frame points -> (N,) bool "road": less than `road_height_m` above a min-z
+    height map (per `cell_m` cell, the lowest point within its 3 x 3 neighbourhood)."""
+    from scipy.ndimage import minimum_filter
+
+    if len(xyz) == 0:
+        return np.zeros(0, bool)
+    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    H, W = ij.max(axis=0) + 1
+    height = np.full(H * W, np.inf)
+    np.minimum.at(height, ij[:, 0] * W + ij[:, 1], xyz[:, 2].astype(np.float64))
+    # A cell that only saw an object (a roof, a wall's top) borrows the ground seen next to it.
+    height = minimum_filter(height.reshape(H, W), size=3, mode="nearest")
+    return xyz[:, 2] - height[ij[:, 0], ij[:, 1]] < road_height_m
 
 
 def class_group(name: str) -> str:

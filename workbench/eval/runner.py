@@ -28,10 +28,10 @@ import numpy as np
 from readers.groundtruth import BOXES_TOPIC, CLASSES, POINTS_TOPIC, boxes_from_json
 from workbench.errors import DecodeError, InputError, SourceNotFoundError
 from workbench.eval.baselines import EvalFrame, Method, PointGT
-from workbench.eval.metrics import FlowStats, MetricsConfig, point_flow, region_mask
+from workbench.eval.metrics import FlowStats, MetricsConfig, estimate_road, point_flow, region_mask
 
-__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod",
-           "estimate_road", "evaluate", "gt_from_boxes"]
+__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods",
+           "evaluate", "gt_from_boxes"]
 
 
 @dataclass(frozen=True)
@@ -174,23 +174,6 @@ class _GtStream:
         return None
 
 
-def estimate_road(xyz: np.ndarray, road_height_m: float, cell_m: float = 1.0) -> np.ndarray:
-    """(N, 3) sensor-frame points -> (N,) bool "road": less than `road_height_m` above a min-z
-    height map (per `cell_m` cell, the lowest point within its 3 x 3 neighbourhood)."""
-    from scipy.ndimage import minimum_filter
-
-    if len(xyz) == 0:
-        return np.zeros(0, bool)
-    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
-    ij -= ij.min(axis=0)
-    H, W = ij.max(axis=0) + 1
-    height = np.full(H * W, np.inf)
-    np.minimum.at(height, ij[:, 0] * W + ij[:, 1], xyz[:, 2].astype(np.float64))
-    # A cell that only saw an object (a roof, a wall's top) borrows the ground seen next to it.
-    height = minimum_filter(height.reshape(H, W), size=3, mode="nearest")
-    return xyz[:, 2] - height[ij[:, 0], ij[:, 1]] < road_height_m
-
-
 # ---- the model as a method ---------------------------------------------------------------------
 class ModelMethod:
     """An AMDNet checkpoint streamed with `MotionStream`; the grid's velocity is read back at the
@@ -211,6 +194,10 @@ class ModelMethod:
         model, meta = load_checkpoint(path, device=device)
         return cls(name, model, {"checkpoint": str(path), "sha256": checkpoint_sha256(path),
                                  "variant": model.config.variant.value}, device)
+
+    @property
+    def grid(self):
+        return self._stream.grid
 
     def reset(self) -> None:
         self._stream.reset()
@@ -307,3 +294,20 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
                 on_sweep(str(log_path), report.sweeps)
         reports.append(report)
     return EvalResult(config, results, reports)
+
+
+def build_methods(weights: dict[str, str | os.PathLike] | None = None,
+                  baselines: Sequence[str] = ("zero", "icp-global", "icp-pointwise", "oracle"),
+                  *, device: str = "cpu", oracle_grid=None) -> list[Method]:
+    """Checkpoints (name -> path, in order) then the named baselines, as `evaluate`'s methods.
+
+    The oracle uses `oracle_grid`, else the first checkpoint's grid, else the default grid."""
+    from workbench.eval.baselines import make_baseline
+    from workbench.grid import GridConfig
+
+    methods: list[Method] = [ModelMethod.from_checkpoint(name, path, device)
+                             for name, path in (weights or {}).items()]
+    if oracle_grid is None:
+        oracle_grid = methods[0].grid if methods else GridConfig()
+    methods += [make_baseline(b, grid=oracle_grid) for b in baselines]
+    return methods

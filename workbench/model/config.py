@@ -52,12 +52,12 @@ class ModelConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     point_features: tuple[str, ...] = ("x", "y", "z", "intensity")
     intensity_scale: float = 255.0
-    vfe_channels: tuple[int, ...] = (16, 32)
+    vfe_channels: tuple[int, ...] = (16, 16)
     bev_channels: int = 16
     hidden_channels: int = 16
     backbone_width: int = 32
     fpn_channels: int = 32
-    head_channels: int = 32
+    head_channels: int = 16
     num_sweeps: int = 5
     seg_threshold: float = 0.5
 

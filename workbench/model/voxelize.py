@@ -46,7 +46,8 @@ def voxelize(points: torch.Tensor, batch_index: torch.Tensor, grid: GridConfig, 
     H, W, Z = grid.H, grid.W, grid.Z
     kij, inside = point_cells(grid, points[:, :3])
     keep = inside & (batch_index >= 0) & (batch_index < batch_size)
-    pts, kij, b = points[keep], kij[keep], batch_index[keep]
+    rows = keep.nonzero().squeeze(1)  # one nonzero for the three gathers
+    pts, kij, b = points.index_select(0, rows), kij.index_select(0, rows), batch_index.index_select(0, rows)
     # Key ordered (b, i, j, k): voxels of one BEV column are contiguous after the sort.
     key = ((b * H + kij[:, 1]) * W + kij[:, 2]) * Z + kij[:, 0]
     voxel_key, point_voxel = torch.unique(key, sorted=True, return_inverse=True)

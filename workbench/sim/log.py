@@ -30,14 +30,14 @@ from readers.groundtruth import (
 )
 from readers.ros2_encode import pointcloud2, transform_stamped
 from readers.transforms import to_quat_xyzw
-from readers.writer import Compression, LogWriter
+from readers.writer import Compression, LogWriter, atomic_path
 from workbench.sim.config import Encoding, SimConfig, config_to_json
 from workbench.sim.labels import detections, gt_boxes, object_classes
 from workbench.sim.lidar import SweepPoints, make_scan, simulate_sweep
 from workbench.sim.presets import seed_sequence
-from workbench.sim.scene import TIME_MARGIN_S, build_scene
+from workbench.sim.scene import TIME_MARGIN_S, Scene, build_scene
 
-__all__ = ["SimSummary", "simulate_log", "LIDAR_DTYPE", "METADATA_NAME"]
+__all__ = ["SimSummary", "simulate_log", "write_log", "LIDAR_DTYPE", "METADATA_NAME"]
 
 METADATA_NAME = "motion_workbench.sim"
 LIDAR_DTYPE = np.dtype({
@@ -125,10 +125,20 @@ def simulate_log(config: SimConfig, path: str | Path, *, overwrite: bool = False
     directory is missing or not writable, `ConfigError` for a bad config.
     """
     started = time.perf_counter()
+    atomic_path(path, overwrite=overwrite)  # fail on a bad output before any work
+    return write_log(build_scene(config), path, overwrite=overwrite, progress=progress,
+                     _started=started)
+
+
+def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
+              progress: Callable[[int, int], None] | None = None,
+              _started: float | None = None) -> SimSummary:
+    """Write the log of an already built `scene` (tests build scenes by hand)."""
+    started = time.perf_counter() if _started is None else _started
+    config = scene.config
     sensor = config.sensor
     period_ns = sensor.period_ns
     t0_ns = config.start_time_ns
-    scene = build_scene(config)
     scan = make_scan(sensor, config.time_slices)
     classes = object_classes(scene)
     class_of_owner = np.array([0] + [CLASSES.index(c) for c in classes], np.uint16)

@@ -172,8 +172,11 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     if state is not None:
         model, _ = load_checkpoint(state.model)
         if model_config is not None and model_config != model.config:
-            raise ConfigError(f"{out_dir} was trained with another model config; resume without "
-                              "one or start a new run")
+            ours, theirs = model_config.to_dict(), model.config.to_dict()
+            diff = {k: (theirs[k], ours[k]) for k in ours if ours[k] != theirs[k]}
+            raise ConfigError(f"{out_dir} was trained with another model config (field: "
+                              f"(checkpoint, asked)): {diff}; resume with the checkpoint's "
+                              "config or start a new run")
     else:
         torch.manual_seed(config.seed)  # the initial weights are part of the run's seed
         model = AMDNet(model_config or ModelConfig())
