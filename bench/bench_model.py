@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -26,7 +27,6 @@ import torch
 from workbench.grid import curr_from_prev
 from workbench.model import AMDNet, ModelConfig, MotionStream, Variant
 
-stream_clock_cpu = [False]  # --cpu-clock: time the stages in thread CPU time (robust to a shared CPU)
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
 DT_NS = 100_000_000
 
@@ -65,10 +65,10 @@ def _pose(t: int) -> np.ndarray:
     return m
 
 
-def _rnn_stages(stream: MotionStream, points: np.ndarray, pose: np.ndarray, times: dict[str, list[float]]) -> None:
+def _rnn_stages(stream: MotionStream, points: np.ndarray, pose: np.ndarray, times: dict[str, list[float]],
+                clock) -> None:
     """One RNN streaming step, stage by stage (the same calls `MotionStream` makes)."""
     model, grid = stream.model, stream.grid
-    clock = time.thread_time if stream_clock_cpu[0] else time.perf_counter
     marks = [clock()]
     pts = torch.from_numpy(points)
     voxels = model.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), grid, 1)
@@ -99,14 +99,16 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a ModelConfig field (a lever to try), e.g. --set bev_channels=16")
     ap.add_argument("--cpu-clock", action="store_true",
-                    help="stage split in this thread's CPU time (use with --threads 1 on a shared CPU)")
+                    help="time in this thread's CPU time, not wall time: with --threads 1 a figure of "
+                         "the work that other jobs on a shared CPU do not inflate")
     args = ap.parse_args()
-    stream_clock_cpu[0] = args.cpu_clock
+    clock = time.thread_time if args.cpu_clock else time.perf_counter
     torch.set_num_threads(args.threads)
     sweeps, intensity_scale, source = _load_sweeps(args.sweeps)
     overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     base = ModelConfig(intensity_scale=intensity_scale, **overrides)
+    print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (other jobs share this CPU)")
     print(f"torch {torch.__version__}, {args.threads} threads, input: {source}, "
           f"{np.mean([len(s) for s in sweeps]):.0f} points/sweep, grid {base.grid.H}x{base.grid.W}")
     print(f"config: {base.to_dict()}")
@@ -124,19 +126,22 @@ def main() -> None:
         for t in range(warmup + args.reps):
             pts = sweeps[t % len(sweeps)]
             for v in variants:
-                a = time.perf_counter()
+                a = clock()
                 streams[v].step(pts, _pose(t), t * DT_NS)
                 if t >= warmup:
-                    totals[v].append((time.perf_counter() - a) * 1e3)
+                    totals[v].append((clock() - a) * 1e3)
             times = stages if t >= warmup else {k: [] for k in stages}
-            _rnn_stages(staged, pts, _pose(t), times)
+            _rnn_stages(staged, pts, _pose(t), times, clock)
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
     med = {v: statistics.median(ts) for v, ts in totals.items()}
-    print(f"\nAMDNet-RNN streaming, ms/sweep (median of {args.reps}; min in brackets):")
+    kind = "thread CPU time" if args.cpu_clock else "wall time"
+    print(f"\nAMDNet-RNN streaming, ms/sweep in {kind} (median of {args.reps}; min in brackets):")
     for name, ts in stages.items():
         print(f"  {name:14s} {statistics.median(ts):7.1f}  [{min(ts):6.1f}]")
     rnn = med[Variant.RNN]
-    print(f"  {'MotionStream.step':14s} {rnn:7.1f}  [{min(totals[Variant.RNN]):6.1f}]  target <= 100 ms "
-          f"({'met' if rnn <= 100 else f'missed by {rnn - 100:.0f} ms'})")
+    verdict = ("the 100 ms target is for wall time" if args.cpu_clock else
+               f"target <= 100 ms {'met' if rnn <= 100 else f'missed by {rnn - 100:.0f} ms'}")
+    print(f"  {'MotionStream.step':14s} {rnn:7.1f}  [{min(totals[Variant.RNN]):6.1f}]  {verdict}")
     for v in variants[1:]:
         print(f"AMDNet-{v.value}: {med[v]:7.1f} ms per new sweep [{min(totals[v]):6.1f}], "
               f"ratio to RNN streaming {med[v] / rnn:.2f}x (paper: {'220/72 = 3.06' if v is Variant.PCT else '180/72 = 2.5'})")

@@ -49,12 +49,12 @@ def main() -> None:
     inside = (np.abs(xyz[:, 0]) < e) & (np.abs(xyz[:, 1]) < e)
     static = inside & (sp.owner < 0)
     z = np.clip(xyz[static, 2] + 1.8, 0, 6)
-    ax.scatter(xyz[static, 0], xyz[static, 1], s=0.15, c=z, cmap="Greys", vmin=-2, vmax=7,
+    ax.scatter(xyz[static, 0], xyz[static, 1], s=0.2, c=z, cmap="Greys", vmin=-1.5, vmax=5,
                linewidths=0)
     for cls in sorted({classes[o] for o in np.unique(sp.owner[inside & (sp.owner >= 0)])}):
         sel = inside & (sp.owner >= 0)
         sel[sel] = np.array([classes[o] == cls for o in sp.owner[sel]])
-        ax.scatter(xyz[sel, 0], xyz[sel, 1], s=0.6, color=colour[cls], linewidths=0)
+        ax.scatter(xyz[sel, 0], xyz[sel, 1], s=2.0, color=colour[cls], linewidths=0)
     seen = set()
     for b in boxes:
         if abs(b.center[0]) > e or abs(b.center[1]) > e:

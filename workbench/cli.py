@@ -196,6 +196,45 @@ def simulate_cmd(
                f"{s.duration_s:.1f} s simulated in {s.elapsed_s:.1f} s")
 
 
+@app.command("eval")
+def eval_cmd(
+    logs: list[Path] = typer.Argument(..., help="MCAP logs with ground truth (/gt/points or /gt/boxes)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Folder for results.md, results.json and plots."),
+    weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet checkpoint; repeat "
+                                      "for variants (default: the shipped weights, if installed)."),
+    baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle", "--baselines",
+                                  help="Comma-separated baselines; '' for none."),
+    period: float = typer.Option(0.1, "--period", help="Sweep period, s: flow = velocity x period."),
+    warmup: int = typer.Option(1, "--warmup", help="Sweeps per log run but not scored."),
+    max_sweeps: Optional[int] = typer.Option(None, "--max-sweeps", help="At most N sweeps per log."),
+    lidar_topic: Optional[str] = typer.Option(None, "--lidar-topic", help="LiDAR topic (auto)."),
+    untwist: bool = typer.Option(True, "--untwist/--no-untwist", help="Untwist sweeps (per-point time)."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N for the checkpoints."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG plots."),
+    force: bool = typer.Option(False, "--force", help="Replace results already in --out."),
+):
+    """Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
+    normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs."""
+    from workbench.eval import EvalConfig, MetricsConfig, run_eval
+    from workbench.model import default_weights_path
+
+    named = {}
+    for item in weights:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            _fail(ValueError(f"--weights takes NAME=PATH, got {item!r}"))
+        named[name] = Path(path)
+    if not weights and default_weights_path().is_file():
+        named = {"AMDNet-RNN": default_weights_path()}
+    config = EvalConfig(metrics=MetricsConfig(period_s=period), warmup_sweeps=warmup,
+                        max_sweeps=max_sweeps, untwist=untwist, lidar_topic=lidar_topic)
+    chosen = [b.strip() for b in baselines.split(",") if b.strip()]
+    _, files = run_eval(logs, out, weights=named, baselines=chosen, config=config, device=device,
+                        overwrite=force, plots=plots)
+    typer.echo((out / "results.md").read_text())
+    typer.echo("wrote " + ", ".join(str(f) for f in files))
+
+
 @import_app.command("kitti")
 def import_kitti_cmd(
     dataset_dir: Path = typer.Argument(..., help="KITTI odometry root (sequences/, poses/)."),

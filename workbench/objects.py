@@ -22,6 +22,7 @@ from seeding a cluster; `min_cells` drops clusters smaller than a small pedestri
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,7 +151,7 @@ def extract_objects(
     rows, cols = np.nonzero(dynamic)
     if rows.size < config.min_cells:
         return []
-    xy = cell_centers(grid)[rows, cols]  # (M, 2) metric x, y
+    xy = _cell_centers(grid)[rows, cols]  # (M, 2) metric x, y
     vel = velocity[:, rows, cols].T.astype(np.float64)  # (M, 2)
     features = np.concatenate([xy, config.velocity_scale_s * vel], axis=1)  # (M, 4)
     labels = DBSCAN(eps=config.dbscan_eps_m, min_samples=config.dbscan_min_samples).fit_predict(features)
@@ -187,6 +188,14 @@ def extract_objects(
             num_cells=count,
         ))
     return objects
+
+
+@functools.lru_cache(maxsize=4)
+def _cell_centers(grid: GridConfig) -> np.ndarray:
+    # Built once per grid (a 400 x 400 grid costs ~2.5 ms a frame otherwise); read-only.
+    centers = cell_centers(grid)
+    centers.flags.writeable = False
+    return centers
 
 
 def _cluster_box(xy: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray, float]:

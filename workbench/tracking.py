@@ -224,7 +224,7 @@ class Tracker:
         return [dataclasses.replace(t.as_motion_object(), num_cells=objects[t.detection_index].num_cells)
                 for t in tracks if t.confirmed and t.detection_index >= 0]
 
-    def all_tracks(self) -> list[_State]:
+    def _all_tracks(self) -> list[_State]:
         """Every track so far, ended ones included (internal states; used by `track_boxes`)."""
         return self._ended + self._tracks
 
@@ -366,7 +366,7 @@ def track_boxes(
 
     out: list[dict[int, Box]] = [{} for _ in inputs]  # per frame: detection index -> output box
     smoother = KalmanFilter(dim_x=4, dim_z=2)
-    for tr in tracker.all_tracks():
+    for tr in tracker._all_tracks():
         steps, dets, xs, Ps, Fs, Qs = zip(*tr.history)
         x, P = np.stack(xs), np.stack(Ps)  # (n, 4) world (x, y, vx, vy), (n, 4, 4)
         if smooth and len(x) > 1:

@@ -74,7 +74,8 @@ def make_scan(sensor: SensorConfig, slices: int) -> Scan:
     d = np.stack([np.cos(el)[None, :] * np.cos(az)[:, None],
                   np.cos(el)[None, :] * np.sin(az)[:, None],
                   np.broadcast_to(np.sin(el)[None, :], (C, len(el)))], axis=-1)
-    return Scan(sensor, az, el, order, np.arange(C) / C, slices, d.reshape(-1, 3))
+    return Scan(sensor, az, el, order, np.arange(C) / C, slices,
+                d.reshape(-1, 3).astype(np.float32))
 
 
 @dataclass(frozen=True)
@@ -156,30 +157,34 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
     sensor = scan.sensor
     C, B, S = scan.columns, scan.beams, scan.slices
     period = 1.0 / sensor.rate_hz
+    max_r = sensor.max_range_m
     wfs = scene.world_from_sensor(t0_s + scan.fire_frac * period)  # (C, 4, 4) per column
-    origin = wfs[:, :3, 3]
-    # World ray directions: each column's beams rotated by the column's own pose,
+    mid = wfs[C // 2]
+    # Rays live in float32 in a frame translated to the scan-middle sensor position `centre`
+    # (mm precision to the max range, half the memory traffic); ray r = c * B + b.
+    centre = mid[:3, 3].copy()
+    origin = (wfs[:, :3, 3] - centre).astype(np.float32)  # (C, 3)
+    # Each column's beams rotated by the column's own pose:
     # d = cos(el) (cos(az) R e_x + sin(az) R e_y) + sin(el) R e_z.
     rot = wfs[:, :3, :3]
-    h_dir = np.cos(scan.azimuth_rad)[:, None] * rot[:, :, 0] + \
-        np.sin(scan.azimuth_rad)[:, None] * rot[:, :, 1]
-    d = (np.cos(scan.elevation_rad)[None, :, None] * h_dir[:, None, :] +
-         np.sin(scan.elevation_rad)[None, :, None] * rot[:, None, :, 2]).reshape(-1, 3)
-    t_ground, n_ground, surface = scene.world.ground.intersect(
-        np.repeat(origin, B, axis=0), d, sensor.max_range_m)
-    depth = t_ground.copy()
+    h_dir = (np.cos(scan.azimuth_rad)[:, None] * rot[:, :, 0] +
+             np.sin(scan.azimuth_rad)[:, None] * rot[:, :, 1]).astype(np.float32)
+    z_dir = rot[:, :, 2].astype(np.float32)
+    ce = np.cos(scan.elevation_rad).astype(np.float32)[None, :]
+    se = np.sin(scan.elevation_rad).astype(np.float32)[None, :]
+    d = tuple((ce * h_dir[:, i:i + 1] + se * z_dir[:, i:i + 1]).reshape(-1) for i in range(3))
+    o_ray = tuple(np.repeat(origin[:, i], B) for i in range(3))
+    depth, n_ground, surface = scene.world.ground.intersect(o_ray, d, centre, max_r)
 
-    mid = wfs[C // 2]
     sfw = invert(mid)
     dpos = float(np.linalg.norm(origin[-1] - origin[0]))
     dyaw = abs(float(np.angle(np.exp(1j * (np.arctan2(wfs[-1, 1, 0], wfs[-1, 0, 0]) -
                                            np.arctan2(wfs[0, 1, 0], wfs[0, 0, 0]))))))
-    max_r = sensor.max_range_m
 
     # Static world (and parked cars): one window each for the whole sweep.
     st_prims = scene.world.static
-    dist = np.linalg.norm(st_prims.center - mid[:3, 3], axis=1)
-    near = dist - np.linalg.norm(st_prims.half, axis=1) < max_r
+    dist = np.linalg.norm(st_prims.center - centre, axis=1)
+    near = np.flatnonzero(dist - np.linalg.norm(st_prims.half, axis=1) < max_r)
     st = st_prims.take(near)
     pad = dpos / 2 / np.maximum(dist[near], 1.0)
     sw = _windows(st, st.half, sfw, dyaw / 2 + pad + 1e-3, pad + 0.004, scan)
@@ -189,7 +194,7 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
     t_slices = t0_s + (np.arange(S) + 0.5) / S * period
     ms = mv.states(scene.world.ground, np.append(t_slices, t0_s + period / 2))
     m_mid = np.stack([ms["x"][:, -1], ms["y"][:, -1]], axis=1)
-    m_near = np.linalg.norm(m_mid - mid[:2, 3], axis=1) < max_r + 20.0
+    m_near = np.linalg.norm(m_mid - centre[:2], axis=1) < max_r + 20.0
     prim_idx = np.flatnonzero(m_near[mv.prim_mover])
     posed_mid = mv.prims(ms, prim_idx, np.full(len(prim_idx), S))
     pm = mv.prim_mover[prim_idx]
@@ -198,7 +203,7 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
         np.hypot(*(posed_mid.center[:, :2] - m_mid[pm]).T)
     grow = (speed + np.abs(ms["yaw_rate"][pm, -1]) * reach) * period / 2 + 0.02
     inflated = posed_mid.half + np.stack([grow, grow, np.zeros_like(grow)], axis=1)
-    mdist = np.linalg.norm(posed_mid.center - mid[:3, 3], axis=1)
+    mdist = np.linalg.norm(posed_mid.center - centre, axis=1)
     mpad = dpos / 2 / np.maximum(mdist, 1.0)
     mw = _windows(posed_mid, inflated, sfw, dyaw / 2 + mpad + 1e-3, mpad + 0.004, scan)
     w_idx, w_slice, m_clo, m_nc = _split_by_slice(mw[0], mw[1], scan)
@@ -211,20 +216,17 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
     nb = np.concatenate([sw[3], mw[3][w_idx]])
     slice_of = np.concatenate([np.full(len(st), -1), w_slice])
     # Lower bound of the range of any ray to a primitive (ray origins move by <= dpos / 2).
-    d_min = np.concatenate([sw[4], mw[4][w_idx]]) - dpos / 2 - 0.05
+    d_min = (np.concatenate([sw[4], mw[4][w_idx]]) - dpos / 2 - 0.05).astype(np.float32)
 
     # Near to far, so that rays already stopped by the ground or nearer primitives are dropped
     # before the (costly) exact test: a candidate survives only if its ray's current depth
     # exceeds the primitive's lower-bound distance.
     winner = np.full(len(depth), -1, np.int64)
     live = (nc > 0) & (nb > 0)
-    # float32 in a frame centred at the scan-middle sensor position (see raycast.intersect).
-    centre = mid[:3, 3]
-    o32 = (origin - centre).astype(np.float32)
-    d32 = d.astype(np.float32)
-    c32 = (prims.center - centre).astype(np.float32)
-    h32 = prims.half.astype(np.float32)
+    pc = [np.ascontiguousarray(prims.center[:, i] - centre[i], np.float32) for i in range(3)]
+    ph = [np.ascontiguousarray(prims.half[:, i], np.float32) for i in range(3)]
     cos32, sin32 = np.cos(prims.yaw).astype(np.float32), np.sin(prims.yaw).astype(np.float32)
+    oc = [np.ascontiguousarray(origin[:, i]) for i in range(3)]
     for lo_m, hi_m in _DISTANCE_BANDS:
         for kind in (BOX, CYLINDER, ELLIPSOID):
             sel = np.flatnonzero(live & (prims.kind == kind) & (d_min >= lo_m) & (d_min < hi_m))
@@ -232,15 +234,16 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
                 continue
             wid, col, ray = _pairs(c_lo[sel], nc[sel], b_lo[sel], nb[sel], scan)
             wid = sel[wid]
-            open_ = depth[ray] > d_min[wid]
+            open_ = np.flatnonzero(depth[ray] > d_min[wid])
             wid, col, ray = wid[open_], col[open_], ray[open_]
-            t_in, t_out = intersect(kind, _take(o32, col), _take(d32, ray), _take(c32, wid),
-                                    _take(h32, wid), cos32[wid], sin32[wid])
-            t_in, t_out = t_in.astype(np.float64), t_out.astype(np.float64)
+            t_in, t_out = intersect(
+                kind, tuple(oc[i][col] - pc[i][wid] for i in range(3)),
+                tuple(d[i][ray] for i in range(3)), tuple(ph[i][wid] for i in range(3)),
+                cos32[wid], sin32[wid])
             porous = prims.porous[wid] & np.isfinite(t_in)
             if porous.any():  # foliage: some rays pass, the rest return from inside the crown
                 k = np.flatnonzero(porous)
-                u = rng.random((2, len(k)))
+                u = rng.random((2, len(k)), np.float32)
                 depth_in = np.minimum(t_out[k] - t_in[k], 1.5)
                 t_in[k] = np.where(u[0] < 0.35, np.inf, t_in[k] + 0.6 * u[1] * depth_in)
             hit = np.flatnonzero(t_in < depth[ray])
@@ -250,43 +253,52 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
             np.minimum.at(depth, ray, t_in)
             won = t_in == depth[ray]
             winner[ray[won]] = wid[won]
+    return _returns(scene, scan, rng, wfs[0], centre, origin, d, depth, winner, n_ground,
+                    surface, prims, slice_of, ms)
 
-    # Surface properties of every return.
-    rays = np.flatnonzero(np.isfinite(depth) & (depth > sensor.min_range_m) & (depth < max_r))
+
+def _returns(scene, scan, rng, stamp, centre, origin, d, depth, winner, n_ground, surface,
+             prims, slice_of, ms) -> SweepPoints:
+    """Intensity, dropouts, noise and ground truth of the rays that hit something."""
+    sensor = scan.sensor
+    B, max_r = scan.beams, sensor.max_range_m
+    rays = np.flatnonzero((depth > sensor.min_range_m) & (depth < max_r))
     wr = winner[rays]
-    dr = _take(d, rays)
-    p_world = _take(origin, rays // B) + depth[rays, None] * dr
-    normal = _take(n_ground, rays)
+    col = rays // B
+    r = depth[rays]
+    dr = np.stack([d[i][rays] for i in range(3)], axis=1)  # (n, 3)
+    p = _take(origin, col) + r[:, None] * dr  # (n, 3) local frame
+    normal = [n_ground[i][rays] for i in range(3)]  # 1-D each: fast scatters below
     surf = surface[rays]
-    refl = np.where(scene.world.ground.marking(p_world[:, 0], p_world[:, 1]) & (surf == ROAD),
-                    _MARKING_REFL, _GROUND_REFL[surf])
+    mark = scene.world.ground.marking(p[:, 0] + centre[0], p[:, 1] + centre[1])
+    refl = np.where(mark & (surf == ROAD), _MARKING_REFL, _GROUND_REFL[surf]).astype(np.float32)
     k_prim = np.flatnonzero(wr >= 0)
+    wk = wr[k_prim]
+    kinds = prims.kind[wk]
     for kind in (BOX, CYLINDER, ELLIPSOID):
-        k = k_prim[prims.kind[wr[k_prim]] == kind]
+        k = np.flatnonzero(kinds == kind)
         if len(k):
-            w = wr[k]
-            nk = normals(kind, _take(p_world, k), _take(prims.center, w), _take(prims.half, w),
-                         prims.yaw[w])
+            w = wk[k]
+            nk = normals(kind, _take(p, k_prim[k]).astype(np.float64),
+                         _take(prims.center, w) - centre, _take(prims.half, w), prims.yaw[w])
             for i in range(3):  # 1-D scatters: row scatters are slow in numpy 2.x
-                normal[k, i] = nk[:, i]
-    refl[k_prim] = prims.refl[wr[k_prim]]
-    cos_inc = np.abs(normal[:, 0] * dr[:, 0] + normal[:, 1] * dr[:, 1] + normal[:, 2] * dr[:, 2])
+                normal[i][k_prim[k]] = nk[:, i]
+    refl[k_prim] = prims.refl[wk]
+    cos_inc = np.abs(normal[0] * dr[:, 0] + normal[1] * dr[:, 1] + normal[2] * dr[:, 2])
     clean = refl * (0.25 + 0.75 * cos_inc)
     # Dark, grazing surfaces return only close by: detection range ~ sqrt(returned energy).
     r_detect = max_r * np.sqrt(np.clip(clean / 0.2, 0.02, 1.0))
-    u = rng.random((2, len(rays)))
-    keep = np.flatnonzero((depth[rays] < r_detect * (0.85 + 0.3 * u[0])) &
-                          (u[1] >= sensor.dropout_prob))
-    rays, wr, clean = rays[keep], wr[keep], clean[keep]
-    p_world = _take(p_world, keep)
+    u = rng.random((2, len(rays)), np.float32)
+    keep = np.flatnonzero((r < r_detect * (0.85 + 0.3 * u[0])) & (u[1] >= sensor.dropout_prob))
+    rays, wr, clean, r, col = rays[keep], wr[keep], clean[keep], r[keep], col[keep]
+    p = _take(p, keep)
     n = len(rays)
-    rng_noisy = depth[rays] + rng.normal(0.0, sensor.range_noise_m, n)
+    r_noisy = r + rng.normal(0.0, sensor.range_noise_m, n).astype(np.float32)
     # Quantised like a driver's output: ~2 mm coordinates (1/512 m; range resolution of the
     # real units is 2-4 mm) and 8-bit intensity. It also lets zstd shrink the logs by ~40 %.
-    xyz = (np.round(_take(scan.dir_sensor, rays) * rng_noisy[:, None] * 512.0) / 512.0
-           ).astype(np.float32)
-    intensity = np.round(255.0 * np.clip(clean + rng.normal(0.0, sensor.intensity_noise, n),
-                                         0, 1)) / 255.0
+    xyz = np.round(_take(scan.dir_sensor, rays) * (r_noisy[:, None] * 512.0)) / 512.0
+    intensity = np.round(255.0 * np.clip(
+        clean + rng.normal(0.0, sensor.intensity_noise, n).astype(np.float32), 0, 1)) / 255.0
 
     # Ground truth: rigid velocity of the owning mover at the hit, in sensor axes at the stamp.
     owner = np.full(n, -1, np.int32)
@@ -294,20 +306,19 @@ def simulate_sweep(scene: Scene, scan: Scan, t0_s: float, rng: np.random.Generat
     hit = np.flatnonzero(wr >= 0)
     owner[hit] = prims.owner[wr[hit]]
     moving = hit[slice_of[wr[hit]] >= 0]
-    stamp = wfs[0]
     if len(moving):
-        m = owner[moving] - mv.owner_offset
+        m = owner[moving] - scene.movers.owner_offset
         u_s = slice_of[wr[moving]]
         v = np.stack([ms["vx"][m, u_s], ms["vy"][m, u_s], ms["vz"][m, u_s]], axis=1)
-        c = np.stack([ms["x"][m, u_s], ms["y"][m, u_s], ms["z"][m, u_s]], axis=1)
-        vm = rigid_velocity(v, ms["yaw_rate"][m, u_s], c, _take(p_world, moving))
-        r = stamp[:3, :3]  # world -> sensor axes at the stamp: R^T v per row
-        vs = vm[:, :1] * r[0] + vm[:, 1:2] * r[1] + vm[:, 2:3] * r[2]
+        c = np.stack([ms["x"][m, u_s], ms["y"][m, u_s], ms["z"][m, u_s]], axis=1) - centre
+        vm = rigid_velocity(v, ms["yaw_rate"][m, u_s], c, _take(p, moving).astype(np.float64))
+        rs = stamp[:3, :3]  # world -> sensor axes at the stamp: R^T v per row
+        vs = vm[:, :1] * rs[0] + vm[:, 1:2] * rs[1] + vm[:, 2:3] * rs[2]
         for i in range(3):
             velocity[moving, i] = vs[:, i]
     return SweepPoints(
-        xyz=xyz, intensity=intensity.astype(np.float32),
+        xyz=xyz.astype(np.float32), intensity=intensity.astype(np.float32),
         ring=(rays % B).astype(np.uint16),
-        time_offset_ns=np.round(scan.fire_frac[rays // B] * sensor.period_ns).astype(np.uint32),
+        time_offset_ns=np.round(scan.fire_frac[col] * sensor.period_ns).astype(np.uint32),
         velocity=velocity, owner=owner, world_from_sensor=stamp,
     )

@@ -18,6 +18,7 @@ Nothing in the file depends on the wall clock, so a seed and a config give the s
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -154,7 +155,10 @@ def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
     tf_poses = scene.world_from_base((tf_times - t0_ns) / 1e9)
     base_lidar = scene.base_from_sensor
     total_points = 0
-    with LogWriter(path, overwrite=overwrite, compression=Compression.ZSTD) as w:
+    # One writer thread: sweep k is encoded, compressed and written while sweep k + 1 is ray
+    # cast (numpy and zstd release the GIL). Writes keep their order, so bytes stay the same.
+    with LogWriter(path, overwrite=overwrite, compression=Compression.ZSTD) as w, \
+            ThreadPoolExecutor(max_workers=1) as pool:
         out = _Out(w, config.encoding)
         w.add_metadata(METADATA_NAME, {
             "seed": str(config.seed), "preset": config.preset.value, "sensor": sensor.name,
@@ -163,31 +167,41 @@ def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
         })
         out.transform("/tf_static", int(tf_times[0]), "base_link", config.lidar_frame,
                       base_lidar, int(tf_times[0]))
-        next_tf = 0
-        for k in range(n_sweeps):
-            stamp_ns = t0_ns + k * period_ns
+        next_tf = [0]
+
+        def write_tf(until_ns: int) -> None:
+            while next_tf[0] < len(tf_times) and tf_times[next_tf[0]] <= until_ns:
+                t = int(tf_times[next_tf[0]])
+                out.transform("/tf", t, "map", "base_link", tf_poses[next_tf[0]], t)
+                next_tf[0] += 1
+
+        def write_sweep(stamp_ns: int, sp: SweepPoints, boxes, dets) -> None:
             end_ns = stamp_ns + period_ns
-            while next_tf < len(tf_times) and tf_times[next_tf] <= end_ns:
-                t = int(tf_times[next_tf])
-                out.transform("/tf", t, "map", "base_link", tf_poses[next_tf], t)
-                next_tf += 1
-            t_s = (stamp_ns - t0_ns) / 1e9
-            sp = simulate_sweep(scene, scan, t_s, rng_sensor)
+            write_tf(end_ns)
             out.cloud(config.lidar_topic, stamp_ns, config.lidar_frame, _lidar_array(sp), end_ns)
             w.write_ros2(POINTS_TOPIC, _PC2, pointcloud2(stamp_ns, config.lidar_frame,
                                                          _gt_array(sp, class_of_owner)), end_ns)
-            boxes = gt_boxes(scene, t_s, sp.world_from_sensor, sensor.max_range_m)
-            counts = np.bincount(sp.owner + 1, minlength=len(classes) + 1)
             w.write_json(BOXES_TOPIC, BOXES_SCHEMA_NAME, BOXES_SCHEMA,
                          boxes_to_json(stamp_ns, config.lidar_frame, boxes), stamp_ns)
-            dets = detections(boxes, counts, config.detector, rng_detect)
             w.write_json(DETECTIONS_TOPIC, BOXES_SCHEMA_NAME, BOXES_SCHEMA,
                          boxes_to_json(stamp_ns, config.lidar_frame, dets), stamp_ns)
+
+        pending = None
+        for k in range(n_sweeps):
+            stamp_ns = t0_ns + k * period_ns
+            t_s = (stamp_ns - t0_ns) / 1e9
+            sp = simulate_sweep(scene, scan, t_s, rng_sensor)
+            boxes = gt_boxes(scene, t_s, sp.world_from_sensor, sensor.max_range_m)
+            counts = np.bincount(sp.owner + 1, minlength=len(classes) + 1)
+            dets = detections(boxes, counts, config.detector, rng_detect)
+            if pending is not None:
+                pending.result()  # at most one sweep in flight; re-raises a writer error
+            pending = pool.submit(write_sweep, stamp_ns, sp, boxes, dets)
             total_points += len(sp.xyz)
             if progress is not None:
                 progress(k + 1, n_sweeps)
-        for i in range(next_tf, len(tf_times)):
-            t = int(tf_times[i])
-            out.transform("/tf", t, "map", "base_link", tf_poses[i], t)
+        if pending is not None:
+            pending.result()
+        write_tf(tf_times[-1])
     return SimSummary(Path(path), n_sweeps, total_points, len(scene.movers), len(classes),
                       config.duration_s, time.perf_counter() - started)

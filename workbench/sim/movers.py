@@ -145,7 +145,10 @@ def spawn_movers(rng: np.random.Generator, traffic: TrafficConfig, world: WorldC
     paths: list[Path] = []
     plans: list[SpeedPlan] = []
     P = world.block_pitch_m
-    for _ in range(traffic.n_movers if len(names) else 0):
+    # Candidates beyond the count replace those dropped for crossing the ego's path.
+    n_candidates = int(np.ceil(traffic.n_movers * 1.5)) if len(names) else 0
+    primary = []  # candidate index of each mover (a pusher shares its cart's)
+    for cand in range(n_candidates):
         cls = str(rng.choice(names, p=weights / weights.sum()))
         s = rng.uniform(0, min(ego_reach_m, ego_path.length_m))
         anchor = np.array([np.interp(s, ego_path.s_m, ego_path.xy_m[:, i]) for i in range(2)])
@@ -160,7 +163,7 @@ def spawn_movers(rng: np.random.Generator, traffic: TrafficConfig, world: WorldC
             elif cls == "construction":
                 lane = 6.0
             else:
-                lane = float(rng.choice(LANE_OFFSETS_M))
+                lane = float(rng.choice(LANE_OFFSETS_M, p=(0.3, 0.7)))  # ego keeps the inner
             path = drive_route(rng, node, int(rng.integers(0, 4)), rng.uniform(10, P - 15),
                                duration_s * 20.0 + 60.0, 0.4, lane, world)
             s0 = 0.0
@@ -171,6 +174,7 @@ def spawn_movers(rng: np.random.Generator, traffic: TrafficConfig, world: WorldC
         shapes.append(shape)
         paths.append(path)
         plans.append(_plan(rng, cls, traffic, duration_s, s0))
+        primary.append(cand)
         if cls in ("stroller", "cart"):  # someone pushes it, one step behind on the same path
             gap = shape.size_m[0] / 2 + 0.45
             pusher = make_shape("pedestrian", rng)
@@ -180,11 +184,17 @@ def spawn_movers(rng: np.random.Generator, traffic: TrafficConfig, world: WorldC
             paths.append(path)
             plans.append(SpeedPlan(pl.times_s, pl.targets_mps, pl.initial_mps, pl.accel_mps2,
                                    pl.decel_mps2, pl.lateral_accel_mps2, pl.s0_m - gap))
+            primary.append(cand)
     t_end_s = ego.t0_s + ego.dt_s * (ego.x_m.shape[1] - 1)
     traj = integrate(paths, plans, ego.t0_s, t_end_s, dt_s=ego.dt_s)
     gap = np.hypot(traj.x_m[:, ::5] - ego.x_m[:, ::5], traj.y_m[:, ::5] - ego.y_m[:, ::5])
     radius = np.array([np.hypot(sh.size_m[0], sh.size_m[1]) / 2 for sh in shapes])
-    keep = np.flatnonzero(gap.min(axis=1, initial=np.inf) > radius + 3.0) if shapes else []
+    clear = gap.min(axis=1, initial=np.inf) > radius + 3.0 if shapes else np.zeros(0, bool)
+    primary_arr = np.asarray(primary, np.int64)
+    # A candidate is kept whole (cart and pusher together) if all its movers stay clear.
+    bad = np.unique(primary_arr[~clear])
+    ok_cands = np.setdiff1d(np.unique(primary_arr), bad)[:traffic.n_movers]
+    keep = np.flatnonzero(np.isin(primary_arr, ok_cands))
     classes = [classes[i] for i in keep]
     shapes = [shapes[i] for i in keep]
     traj = Trajectories(traj.t0_s, traj.dt_s, *(getattr(traj, f)[keep] for f in (

@@ -63,44 +63,38 @@ class Prims:
 _FIELDS = ("center", "half", "yaw", "kind", "refl", "owner", "porous")
 
 
-def _to_local(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Rotate the xy of (P, 3) vectors by -yaw (c = cos yaw, s = sin yaw)."""
-    return c * v[:, 0] + s * v[:, 1], c * v[:, 1] - s * v[:, 0], v[:, 2]
-
-
-def intersect(kind: int, o: np.ndarray, d: np.ndarray, center: np.ndarray, half: np.ndarray,
-              cos_yaw: np.ndarray, sin_yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def intersect(kind: int, q: tuple, d: tuple, half: tuple, cos_yaw: np.ndarray,
+              sin_yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Entry and exit range (P,), (P,) of P rays against P primitives of one `kind`.
 
-    o, d: (P, 3) ray origins and unit directions; center, half: (P, 3); cos_yaw, sin_yaw: (P,).
-    Works in the arrays' dtype: callers pass float32 in a frame centred near the sensor, which
-    keeps mm precision out to the max range and halves the memory traffic.
+    q = (qx, qy, qz): ray origins minus primitive centres; d = (dx, dy, dz): unit directions;
+    half = (hx, hy, hz); each (P,). Works in the arrays' dtype: callers pass float32 in a frame
+    centred near the sensor, which keeps mm precision out to the max range.
     """
-    q = o - center
+    qx, qy, qz = q
+    dx, dy, dz = d
+    hx, hy, hz = half
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if kind == CYLINDER:
             # Vertical: no rotation needed. Side from the 2D quadratic, plus the top cap.
-            r, hz = half[:, 0], half[:, 2]
-            a = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
-            b = q[:, 0] * d[:, 0] + q[:, 1] * d[:, 1]
-            cc = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] - r * r
-            disc = b * b - a * cc
+            a = dx * dx + dy * dy
+            b = qx * dx + qy * dy
+            disc = b * b - a * (qx * qx + qy * qy - hx * hx)
             root = np.sqrt(np.maximum(disc, 0.0))
             t_side = (-b - root) / a
-            z_side = q[:, 2] + t_side * d[:, 2]
-            ok_side = (disc >= 0) & (t_side > 0) & (np.abs(z_side) <= hz)
-            t_top = (hz - q[:, 2]) / d[:, 2]
-            rx, ry = q[:, 0] + t_top * d[:, 0], q[:, 1] + t_top * d[:, 1]
-            ok_top = (q[:, 2] > hz) & (d[:, 2] < 0) & (rx * rx + ry * ry <= r * r)
+            ok_side = (disc >= 0) & (t_side > 0) & (np.abs(qz + t_side * dz) <= hz)
+            t_top = (hz - qz) / dz
+            rx, ry = qx + t_top * dx, qy + t_top * dy
+            ok_top = (qz > hz) & (dz < 0) & (rx * rx + ry * ry <= hx * hx)
             t_in = np.minimum(np.where(ok_side, t_side, np.inf), np.where(ok_top, t_top, np.inf))
             t_out = np.where(np.isfinite(t_in), (-b + root) / a, np.inf)
             return t_in, t_out
         c, s = cos_yaw, sin_yaw
-        qx, qy, qz = _to_local(q, c, s)
-        dx, dy, dz = _to_local(d, c, s)
+        lqx, lqy = c * qx + s * qy, c * qy - s * qx  # rotate by -yaw into the primitive frame
+        ldx, ldy = c * dx + s * dy, c * dy - s * dx
         if kind == BOX:
             t_near = t_far = None
-            for qa, da, ha in ((qx, dx, half[:, 0]), (qy, dy, half[:, 1]), (qz, dz, half[:, 2])):
+            for qa, da, ha in ((lqx, ldx, hx), (lqy, ldy, hy), (qz, dz, hz)):
                 inv = 1.0 / da
                 t1, t2 = (-ha - qa) * inv, (ha - qa) * inv
                 # fmin/fmax skip the nan of a ray lying in a face's plane.
@@ -110,12 +104,11 @@ def intersect(kind: int, o: np.ndarray, d: np.ndarray, center: np.ndarray, half:
             hit = (t_near <= t_far) & (t_near > 0)
             return np.where(hit, t_near, np.inf), np.where(hit, t_far, np.inf)
         assert kind == ELLIPSOID, kind
-        qx, qy, qz = qx / half[:, 0], qy / half[:, 1], qz / half[:, 2]
-        dx, dy, dz = dx / half[:, 0], dy / half[:, 1], dz / half[:, 2]
-        a = dx * dx + dy * dy + dz * dz
-        b = qx * dx + qy * dy + qz * dz
-        cc = qx * qx + qy * qy + qz * qz - 1.0
-        disc = b * b - a * cc
+        ux, uy, uz = lqx / hx, lqy / hy, qz / hz
+        vx, vy, vz = ldx / hx, ldy / hy, dz / hz
+        a = vx * vx + vy * vy + vz * vz
+        b = ux * vx + uy * vy + uz * vz
+        disc = b * b - a * (ux * ux + uy * uy + uz * uz - 1.0)
         root = np.sqrt(np.maximum(disc, 0.0))
         t_in = (-b - root) / a
         hit = (disc >= 0) & (t_in > 0)
@@ -132,8 +125,8 @@ def normals(kind: int, p: np.ndarray, center: np.ndarray, half: np.ndarray,
         n = np.stack([q[:, 0], q[:, 1], np.zeros(len(q))], axis=1)
         n[top] = (0.0, 0.0, 1.0)
     else:
-        lx, ly, lz = _to_local(q, c, s)
-        loc = np.stack([lx, ly, lz], axis=1) / half
+        loc = np.stack([c * q[:, 0] + s * q[:, 1], c * q[:, 1] - s * q[:, 0], q[:, 2]],
+                       axis=1) / half
         if kind == BOX:
             axis = np.argmax(np.abs(loc), axis=1)
             n_loc = np.zeros_like(loc)

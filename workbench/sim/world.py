@@ -65,47 +65,57 @@ class Ground:
     def height(self, x, y):
         return self.base(x, y) + self.kerb_m * self.in_block(x, y)
 
-    def intersect(self, o: np.ndarray, d: np.ndarray, max_range_m: float):
-        """Range (N,), normal (N, 3) (a view) and surface code (N,) of rays o + t d (N, 3).
+    def intersect(self, o: tuple, d: tuple, offset: np.ndarray, max_range_m: float):
+        """Range (N,), normal (nx, ny, nz) and surface code (N,) of rays on the ground.
 
+        o = (ox, oy, oz) and d = (dx, dy, dz), each (N,) float32, in a frame translated by
+        `offset` (3,) from the world (e.g. centred at the sensor, for float32 precision).
         Misses (rays that do not descend onto the ground within ~`max_range_m`) get inf.
         """
-        gx, gy = self.grade
-        fp0 = d[:, 2] - gx * d[:, 0] - gy * d[:, 1]
+        ox, oy, oz = o
+        dx, dy, dz = d
+        cx, cy, cz = (float(v) for v in offset)
+        gx0, gy0 = self.grade
+        fp0 = dz - gx0 * dx - gy0 * dy
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_plane = (gx * o[:, 0] + gy * o[:, 1] - o[:, 2]) / fp0
+            t_plane = (gx0 * ox + gy0 * oy + (gx0 * cx + gy0 * cy - cz) - oz) / fp0
         # Only rays that reach the mean plane well within range can hit the ground in range.
         idx = np.flatnonzero((fp0 < -1e-4) & (t_plane > 0) & (t_plane < 2.5 * max_range_m))
-        t = np.full(len(d), np.inf)
-        n = np.zeros((3, len(d)))
-        surface = np.zeros(len(d), np.int8)
-        # np.take: row gathers by fancy indexing are ~10x slower in numpy 2.x.
-        ti, ni, si = self._intersect(np.take(o, idx, axis=0), np.take(d, idx, axis=0))
-        t[idx], surface[idx] = ti, si
-        for i in range(3):
-            n[i, idx] = ni[i]
-        return t, n.T, surface
+        n = len(dx)
+        t = np.full(n, np.inf, np.float32)
+        nx, ny, nz = np.zeros(n, np.float32), np.zeros(n, np.float32), np.ones(n, np.float32)
+        surface = np.zeros(n, np.int8)
+        sub = [a[idx] for a in (ox, oy, oz, dx, dy, dz)]
+        ti, (sx, sy, sz), si = self._intersect(*sub, t_plane[idx], (cx, cy, cz))
+        t[idx], nx[idx], ny[idx], nz[idx], surface[idx] = ti, sx, sy, sz, si
+        return t, (nx, ny, nz), surface
 
-    def _intersect(self, o: np.ndarray, d: np.ndarray):
+    def _local_bag(self, x, y, offset):
+        """Height above `offset` and gradient at local (x, y): float32, world-consistent."""
+        (gx, gy), (kx, ky), (px, py) = self.grade, self.wavenumber, self.phase
+        cx, cy, cz = offset
+        ax = kx * x + np.float32(kx * cx + px)
+        ay = ky * y + np.float32(ky * cy + py)
+        sx, sy, cxs, cys = np.sin(ax), np.sin(ay), np.cos(ax), np.cos(ay)
+        h = gx * x + gy * y + np.float32(gx * cx + gy * cy - cz) + self.amp_m * sx * sy
+        return h, gx + self.amp_m * kx * cxs * sy, gy + self.amp_m * ky * sx * cys
+
+    def _intersect(self, ox, oy, oz, dx, dy, dz, t, offset):
         """Newton steps onto the road surface from the mean plane; the sidewalk top and the
         kerb face follow from the last step without more trigonometry."""
-        ox, oy, oz = (np.ascontiguousarray(o[:, i]) for i in range(3))
-        dx, dy, dz = (np.ascontiguousarray(d[:, i]) for i in range(3))
-        gx0, gy0 = self.grade
-        fp = dz - gx0 * dx - gy0 * dy
-        t = (gx0 * ox + gy0 * oy - oz) / fp
+        cx, cy, _ = offset
         for _ in range(2):
-            h, gx, gy = self.base_and_gradient(ox + t * dx, oy + t * dy)
+            h, gx, gy = self._local_bag(ox + t * dx, oy + t * dy, offset)
             fp = np.minimum(dz - gx * dx - gy * dy, -1e-6)
             t = t - (oz + t * dz - h) / fp
         t_road = t
         t_walk = t_road + self.kerb_m / fp  # the raised surface is parallel, kerb_m higher
-        on_walk = self.in_block(ox + t_walk * dx, oy + t_walk * dy)
-        rx, ry = ox + t_road * dx, oy + t_road * dy
+        on_walk = self.in_block(ox + t_walk * dx + cx, oy + t_walk * dy + cy)
+        rx, ry = ox + t_road * dx + cx, oy + t_road * dy + cy  # world xy (float32: ~0.1 mm)
         kerb = ~on_walk & self.in_block(rx, ry)
         # Kerb face: where the ray enters the block rectangle between the two surfaces.
         P, w = self.pitch_m, self.road_half_m
-        bx, by = np.floor(rx / P) * P, np.floor(ry / P) * P
+        bx, by = np.floor(rx / P) * P - cx, np.floor(ry / P) * P - cy
         with np.errstate(divide="ignore", invalid="ignore"):
             enter_x = np.minimum((bx + w - ox) / dx, (bx + P - w - ox) / dx)
             enter_y = np.minimum((by + w - oy) / dy, (by + P - w - oy) / dy)
@@ -273,10 +283,12 @@ def _frontage(rng, cfg: WorldConfig, ground: Ground, o, a, length, rows, objects
 
 def build_world(cfg: WorldConfig, rng: np.random.Generator, route_xy: np.ndarray) -> World:
     """The ground and the static structure of every block within `area_margin_m` of the route."""
+    # Python floats, not numpy scalars: numpy 2 promotes float32 arrays by numpy scalars.
     ground = Ground(
-        grade=tuple(rng.uniform(-cfg.max_slope, cfg.max_slope, 2) * 0.7),
-        amp_m=cfg.undulation_m, wavenumber=tuple(2 * np.pi / rng.uniform(150, 300, 2)),
-        phase=tuple(rng.uniform(0, 2 * np.pi, 2)), pitch_m=cfg.block_pitch_m,
+        grade=tuple(float(v) for v in rng.uniform(-cfg.max_slope, cfg.max_slope, 2) * 0.7),
+        amp_m=float(cfg.undulation_m),
+        wavenumber=tuple(float(v) for v in 2 * np.pi / rng.uniform(150, 300, 2)),
+        phase=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 2)), pitch_m=cfg.block_pitch_m,
         road_half_m=cfg.road_half_width_m, kerb_m=cfg.kerb_height_m,
     )
     P, w, m = cfg.block_pitch_m, cfg.road_half_width_m, cfg.area_margin_m
