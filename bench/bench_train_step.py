@@ -79,7 +79,8 @@ def main() -> None:
         samples = [augment_sequence(s, *random_augmentation(rng, cfg.rotation_max_rad,
                                                              (cfg.scale_min, cfg.scale_max)))
                    for s in draw()]
-        crop = choose_crop(rng, model_cfg.grid, cfg.crop_m, samples, mover_prob=cfg.mover_crop_prob)
+        crop = choose_crop(rng, model_cfg.grid, cfg.crop_m, [s.boxes for s in samples],
+                           mover_prob=cfg.mover_crop_prob)
         batch = make_batch(samples, crop)
         t1 = time.perf_counter()
         out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)

@@ -1,6 +1,6 @@
 """Draw one simulated sweep in bird's-eye view with its ground-truth boxes -> docs/sim_sweep.png.
 
-    .venv/bin/python examples/plot_sim_sweep.py [--preset demo] [--seed 3] [--sensor hdl64]
+    .venv/bin/python examples/plot_sim_sweep.py [--preset demo] [--seed 0] [--sensor hdl64]
 
 Points are coloured by class (static world grey, shaded by height); every box is outlined in
 its class colour with a velocity arrow. matplotlib is only needed by this script.
@@ -27,9 +27,9 @@ from workbench.sim.scene import build_scene  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--preset", default="demo")
-    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sensor", default="hdl64")
-    ap.add_argument("--time-s", type=float, default=3.0)
+    ap.add_argument("--time-s", type=float, default=2.0)
     ap.add_argument("--extent-m", type=float, default=45.0)
     ap.add_argument("-o", "--out", default=str(Path(__file__).resolve().parents[1] / "docs" /
                                                  "sim_sweep.png"))

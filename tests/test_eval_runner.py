@@ -227,3 +227,17 @@ def test_oracle_beats_zero_motion_on_the_argoverse2_pair(tmp_path):
     assert result.logs[0].scored == 1 and result.logs[0].ground_source == "is_ground"
     assert zero.split_count[:, 1].sum() > 100  # the pair has movers in front of the car
     assert oracle.epe_dynamic() < 0.5 * zero.epe_dynamic()
+
+
+def test_oracle_beats_zero_motion_on_a_tiny_simulated_benchmark_log(tmp_path):
+    """A half-second benchmark-preset log (sparse VLP-32C): the oracle wins on EPE-dynamic, and
+    the road is estimated (the simulator writes no is_ground)."""
+    sim = pytest.importorskip("workbench.sim", reason="simulator not importable")
+    cfg = sim.preset_config("benchmark", seed=0, duration_s=0.5,
+                            sensor=sim.sensor_preset("vlp32c", columns=600))
+    sim.simulate_log(cfg, tmp_path / "bench.mcap")
+    result = _run(tmp_path / "bench.mcap", config=EvalConfig())
+    zero, oracle = result.methods["zero"].all, result.methods["oracle"].all
+    assert result.logs[0].scored == 4 and result.logs[0].ground_source == "estimated"
+    assert zero.split_count[:, 1].sum() > 100
+    assert oracle.epe_dynamic() < 0.2 * zero.epe_dynamic()

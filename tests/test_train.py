@@ -103,7 +103,7 @@ def test_make_batch_crops_points_and_shapes() -> None:
     """A batch holds T point tensors inside the crop, (B, T, 4, 4) poses and (B, H, W) labels."""
     sample, _, _ = _scene()
     grid = GridConfig.square(40.0)
-    crop = choose_crop(np.random.default_rng(3), grid, 16.0, [sample, sample], mover_prob=1.0)
+    crop = choose_crop(np.random.default_rng(3), grid, 16.0, [sample.boxes] * 2, mover_prob=1.0)
     assert (crop.H, crop.W) == (80, 80) and crop.cell_m == grid.cell_m and crop.Z == grid.Z
     batch = make_batch([sample, sample], crop)
     assert len(batch.points) == 5 and tuple(batch.world_from_sensor.shape) == (2, 5, 4, 4)
@@ -247,7 +247,7 @@ def test_tiny_training_overfits_one_batch(tiny_log, tmp_path) -> None:
     from workbench.train import TrainConfig, train
 
     cfg = TrainConfig(steps=30, batch_size=2, crop_m=8.0, lr=3e-3, fixed_batch=True,
-                      checkpoint_every_steps=100, mover_crop_prob=1.0, seed=1, num_threads=2)
+                      checkpoint_every_steps=100, mover_crop_prob=1.0, seed=1, num_threads=1)
     r = train(cfg, [tiny_log], tmp_path / "run", model_config=_tiny_model(), progress=False)
     losses = [h["loss"] for h in r.history]
     assert len(losses) == 30 and all(np.isfinite(losses))
@@ -264,7 +264,7 @@ def test_resume_continues_step_and_optimizer(tiny_log, tmp_path) -> None:
     from workbench.train import TrainConfig, train
     from workbench.train.state import latest_state
 
-    kw = dict(batch_size=2, crop_m=8.0, checkpoint_every_steps=5, seed=2, num_threads=2,
+    kw = dict(batch_size=2, crop_m=8.0, checkpoint_every_steps=5, seed=2, num_threads=1,
               lr_step_steps=3, lr_gamma=0.5, cache_dir=str(tmp_path / "cache"))
     train(TrainConfig(steps=5, **kw), [tiny_log], tmp_path / "a", model_config=_tiny_model(),
           progress=False)
@@ -291,7 +291,7 @@ def test_existing_run_needs_resume(tiny_log, tmp_path) -> None:
     from workbench.errors import OutputExistsError
     from workbench.train import TrainConfig, train
 
-    cfg = TrainConfig(steps=1, batch_size=1, crop_m=8.0, num_threads=2)
+    cfg = TrainConfig(steps=1, batch_size=1, crop_m=8.0, num_threads=1)
     train(cfg, [tiny_log], tmp_path / "run", model_config=_tiny_model(), progress=False)
     with pytest.raises(OutputExistsError, match="resume"):
         train(cfg, [tiny_log], tmp_path / "run", model_config=_tiny_model(), progress=False)
@@ -327,7 +327,7 @@ def test_training_on_a_simulated_log(tmp_path) -> None:
     s = cache.sample(6, 5)
     assert s.ignore_points is not None and s.ignore_points.any()  # the sim's GT movers
     assert len(s.boxes) > 0
-    cfg = TrainConfig(steps=2, batch_size=1, num_sweeps=3, crop_m=8.0, num_threads=2,
+    cfg = TrainConfig(steps=2, batch_size=1, num_sweeps=3, crop_m=8.0, num_threads=1,
                       cache_dir=str(tmp_path / "cache"))
     r = train(cfg, [log], tmp_path / "run", model_config=_tiny_model(), progress=False)
     assert r.steps == 2 and all(np.isfinite(h["loss"]) for h in r.history)

@@ -23,7 +23,7 @@ import numpy as np
 
 from readers import MissingPose, Sweep, open_log
 from readers.mcap_io import McapSource
-from readers.writer import Compression, LogWriter
+from readers.writer import Compression, LogWriter, atomic_path
 from workbench import __version__
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.frame import MotionFrame
@@ -96,11 +96,12 @@ def _input_compression(source: McapSource) -> Compression:
     return Compression.NONE
 
 
-def _load_model(weights: str | Path | None, device: str):
+def _load_model(weights: str | Path | None, device: str, model=None):
     from workbench.model import checkpoint_sha256, default_weights_path, load_checkpoint
 
     path = Path(weights) if weights is not None else default_weights_path()
-    model, meta = load_checkpoint(path, device=device)
+    if model is None:  # batch workers pass the model they loaded once from `weights`
+        model, meta = load_checkpoint(path, device=device)
     return model, path, checkpoint_sha256(path)
 
 
@@ -147,12 +148,18 @@ def annotate_log(
     rrd_path: str | Path | None = None,
     viz_config=None,
     progress: Callable[[int, int | None], None] | None = None,
+    model=None,
+    on_frame: Callable[[Sweep, MotionFrame], None] | None = None,
 ) -> AnnotateSummary:
     """Annotate one log; see the module docstring. Returns what happened.
 
-    `progress(done_sweeps, total_sweeps_or_None)` is called after each sweep.
+    `progress(done_sweeps, total_sweeps_or_None)` is called after each sweep, `on_frame(sweep,
+    frame)` with each sweep's results once they are written. `model`: an AMDNet already loaded
+    from `weights` (batch workers load it once for many logs).
     Raises typed `WorkbenchError`s for bad input (not MCAP, no LiDAR, no poses without
-    `no_ego_motion`, an output that exists without `overwrite`, ...).
+    `no_ego_motion`, an output that exists without `overwrite`, ...), before any work where it
+    can. A damaged input is no error: it is annotated as far as it can be read, and
+    `summary.health_ok` is False.
     """
     from workbench.model import MotionStream, Variant
 
@@ -163,16 +170,17 @@ def annotate_log(
         raise OutputExistsError(f"refusing to write over the input {input_path}")
     if config.no_ego_motion and config.pose_source not in (None, "none"):
         raise ConfigError("--no-ego-motion and --pose-source contradict each other")
+    if (config.start_s is not None and config.end_s is not None
+            and config.end_s <= config.start_s):
+        raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
+    source = McapSource(input_path)  # not MCAP, missing: fail before loading the model
+    atomic_path(output_path, overwrite=overwrite, protect=(input_path,))  # checks only
 
-    model, weights_path, sha = _load_model(weights, config.device)
+    model, weights_path, sha = _load_model(weights, config.device, model)
     if config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
         warnings.warn(f"--no-ego-motion with a {model.config.variant.value} model: every sweep "
                       f"gets an identity pose, so the model sees the ego's own motion as motion "
                       f"(use a no-odo checkpoint for such logs)", stacklevel=2)
-    if (config.start_s is not None and config.end_s is not None
-            and config.end_s <= config.start_s):
-        raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
-    source = McapSource(input_path)
     t0 = source.start_ns or 0
     log = open_log(input_path, lidar_topic=config.lidar_topic,
                    pose_source="none" if config.no_ego_motion else config.pose_source,
@@ -220,6 +228,8 @@ def annotate_log(
                 motion.write(item, frame)
                 if recorder is not None:
                     recorder.log_frame(item, frame)
+                if on_frame is not None:
+                    on_frame(item, frame)
                 summary.sweeps += 1
                 summary.moving_objects += len(frame.objects)
                 track_ids.update(o.track_id for o in frame.objects)
@@ -253,7 +263,7 @@ def annotate_log(
                                          ("undecodable", sk.undecodable)) if v}
     summary.skipped_examples = list(sk.examples[:5])
     summary.health_ok = log.health.ok
-    summary.health = "" if log.health.ok else log.health.describe()
+    summary.health = "" if log.health.ok else "; ".join(log.health.describe())
     summary.rrd = str(rrd_path) if rrd_path is not None else None
     summary.seconds = time.perf_counter() - t_start
     return summary
@@ -261,9 +271,8 @@ def annotate_log(
 
 def _process(sweep: Sweep, stream, tracker: Tracker, adapter: InputAdapter, grid: GridConfig,
              config: AnnotateConfig) -> tuple[MotionFrame, str | None]:
-    pose = None if config.no_ego_motion else sweep.world_from_sensor
-    step = stream.step(adapter(sweep), sweep.world_from_sensor if pose is None else pose,
-                       sweep.t_ns)
+    # With no_ego_motion the log was opened with pose source "none": every pose is identity.
+    step = stream.step(adapter(sweep), sweep.world_from_sensor, sweep.t_ns)
     reset = step.reset_reason.value if step.reset else None
     if step.reset:
         tracker.reset()

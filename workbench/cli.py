@@ -198,8 +198,13 @@ def simulate_cmd(
 
 @app.command("eval")
 def eval_cmd(
-    logs: list[Path] = typer.Argument(..., help="MCAP logs with ground truth (/gt/points or /gt/boxes)."),
+    logs: Optional[list[Path]] = typer.Argument(None, help="MCAP logs with ground truth "
+                                                "(/gt/points or /gt/boxes)."),
     out: Path = typer.Option(..., "-o", "--out", help="Folder for results.md, results.json and plots."),
+    simulate_benchmark: int = typer.Option(0, "--simulate-benchmark", help="Also simulate N logs of "
+                                           "the benchmark preset (seeds 0..N-1) into OUT/logs."),
+    sim_duration: Optional[float] = typer.Option(None, "--sim-duration",
+                                                 help="Seconds per simulated log (preset: 20)."),
     weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet checkpoint; repeat "
                                       "for variants (default: the shipped weights, if installed)."),
     baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle", "--baselines",
@@ -212,10 +217,12 @@ def eval_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N for the checkpoints."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG plots."),
     force: bool = typer.Option(False, "--force", help="Replace results already in --out."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
 ):
     """Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
     normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs."""
     from workbench.eval import EvalConfig, MetricsConfig, run_eval
+    from workbench.eval import simulate_benchmark as simulate
     from workbench.model import default_weights_path
 
     named = {}
@@ -229,8 +236,17 @@ def eval_cmd(
     config = EvalConfig(metrics=MetricsConfig(period_s=period), warmup_sweeps=warmup,
                         max_sweeps=max_sweeps, untwist=untwist, lidar_topic=lidar_topic)
     chosen = [b.strip() for b in baselines.split(",") if b.strip()]
+    logs = list(logs or [])
+    if simulate_benchmark:
+        logs += simulate(out / "logs", simulate_benchmark, duration_s=sim_duration)
+    if not logs:
+        _fail(ValueError("give LOGS or --simulate-benchmark N"))
+    def progress(log: str, sweeps: int) -> None:
+        if not quiet and sweeps % 10 == 0:
+            typer.echo(f"{Path(log).name}: {sweeps} sweeps", err=True)
+
     _, files = run_eval(logs, out, weights=named, baselines=chosen, config=config, device=device,
-                        overwrite=force, plots=plots)
+                        overwrite=force, plots=plots, on_sweep=progress)
     typer.echo((out / "results.md").read_text())
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 

@@ -26,6 +26,9 @@ __all__ = [
     "DatasetLayoutError",
     "MissingDependencyError",
     "InputError",
+    "InputChangedError",
+    "BatchLockedError",
+    "WorkerStartError",
 ]
 
 
@@ -95,6 +98,18 @@ class MissingDependencyError(DeterministicError):
 
 class InputError(DeterministicError, ValueError):
     """A library call got an argument of the wrong shape, dtype or value (the message says which)."""
+
+
+class InputChangedError(DeterministicError):
+    """A batch input's content changed between planning and processing (its job key is stale)."""
+
+
+class BatchLockedError(WorkbenchError):
+    """Another batch driver holds the output directory's ledger."""
+
+
+class WorkerStartError(WorkbenchError):
+    """Batch worker processes die before they can take any log (not a log's fault)."""
 
 
 class ViewerError(WorkbenchError):

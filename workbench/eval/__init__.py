@@ -9,13 +9,14 @@ from workbench.eval.baselines import (Baseline, EvalFrame, IcpConfig, IcpGlobal,
                                       oracle_velocity)
 from workbench.eval.metrics import FlowStats, MetricsConfig, class_group, point_flow, region_mask
 from workbench.eval.report import results_json, results_markdown, run_eval, write_report
-from workbench.eval.runner import (EvalConfig, EvalResult, ModelMethod, build_methods,
-                                   estimate_road, evaluate, gt_from_boxes)
+from workbench.eval.metrics import estimate_road
+from workbench.eval.runner import (EvalConfig, EvalResult, ModelMethod, build_methods, evaluate,
+                                   gt_from_boxes, simulate_benchmark)
 
 __all__ = [
     "Baseline", "EvalConfig", "EvalFrame", "EvalResult", "FlowStats", "IcpConfig", "IcpGlobal",
     "IcpPointwise", "Method", "MetricsConfig", "ModelMethod", "Oracle", "PointGT", "ZeroMotion",
     "build_methods", "class_group", "estimate_road", "evaluate", "gt_from_boxes", "icp",
     "make_baseline", "oracle_velocity", "point_flow", "region_mask", "results_json",
-    "results_markdown", "run_eval", "write_report",
+    "results_markdown", "run_eval", "simulate_benchmark", "write_report",
 ]

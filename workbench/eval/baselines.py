@@ -14,10 +14,14 @@ ground truth) and returns the (N, 2) velocity in m/s of each point (sensor axes,
   i.e. the max-norm flow) and projected back to the points with `workbench.grid.cell_values_at`:
   the floor that a perfect grid predictor reaches, i.e. the error of the discretisation alone.
 
-ICP is a small vectorised scipy cKDTree implementation (point-to-plane by default, Besl-McKay
-point-to-point with a Kabsch step as an option; a correspondence distance cap), estimated on a
-random subset of the non-ground points. open3d was not used: its wheel pulls in ~40 packages
-(dash, flask, ipython, plotly, ...) that this project does not otherwise need.
+ICP is a small vectorised scipy cKDTree implementation (Besl-McKay point-to-point with a Kabsch
+step and a correspondence distance cap), estimated on a random subset of the non-ground points.
+Point-to-point ICP between two sparse scans keeps a bias towards "no motion" (the nearest point
+on a wall is where the other scan's ring happened to hit it): on a simulated VLP-32 pair at
+11 m/s it leaves a 0.07-0.14 m residual although the poses are exact. That is this baseline's
+real behaviour (a point-to-plane variant with normals from the sparse subset was worse, 0.18 m).
+open3d was not used: its wheel pulls in ~40 packages (dash, flask, ipython, plotly, ...) that
+this project does not otherwise need.
 """
 
 from __future__ import annotations
@@ -110,10 +114,6 @@ class IcpConfig:
     # (on the Argoverse 2 pair it cancels the ego's 0.066 m exactly). Ground = less than this
     # above the min-z height map (`metrics.estimate_road`).
     ground_clearance_m: float = 0.3
-    # Point-to-plane converges where point-to-point slides: between two sparse scans the
-    # nearest *point* on a wall is where the other scan's ring happened to hit it, which biases
-    # point-to-point towards "no motion" (10% of an 11 m/s ego's motion on simulated VLP-32 pairs).
-    point_to_plane: bool = True
     seed: int = 0
 
 
@@ -135,54 +135,25 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return out
 
 
-def _normals(tree: cKDTree, k: int = 10) -> np.ndarray:
-    """(M, 3) unit normals of the tree's points: the least-variance axis of their k neighbours."""
-    _, idx = tree.query(tree.data, k=min(k, len(tree.data)))
-    nb = tree.data[idx]  # (M, k, 3)
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", centred, centred))  # ascending eigenvalues
-    return vecs[:, :, 0]
-
-
-def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """The linearised point-to-plane update (Chen-Medioni): (4, 4) minimising sum((T s - d) . n)^2."""
-    from scipy.spatial.transform import Rotation
-
-    a = np.concatenate([np.cross(src, normal), normal], axis=1)  # (M, 6): d/d(omega, t)
-    b = -np.einsum("mi,mi->m", src - dst, normal)
-    x, *_ = np.linalg.lstsq(a, b, rcond=None)
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
-    out[:3, 3] = x[3:]
-    return out
-
-
 def icp(source: np.ndarray, target: np.ndarray, config: IcpConfig = IcpConfig(),
         init: np.ndarray | None = None) -> IcpResult:
-    """Rigid ICP: the (4, 4) `target_from_source` aligning `source` (N, 3) to `target` (M, 3).
-
-    Point-to-plane (target normals from 10 neighbours) by default, point-to-point (Kabsch) with
-    `config.point_to_plane = False`. Bounded by `max_iterations`; each iteration is one
-    vectorised KD-tree query and one small least-squares solve."""
+    """Rigid point-to-point ICP: the (4, 4) `target_from_source` aligning `source` (N, 3) to
+    `target` (M, 3). Bounded by `max_iterations`; each iteration is one vectorised KD-tree query
+    and one Kabsch solve."""
     if source.ndim != 2 or source.shape[1] != 3 or target.ndim != 2 or target.shape[1] != 3:
         raise InputError(f"icp needs (N, 3) and (M, 3) clouds, got {source.shape} and {target.shape}")
     src = np.asarray(source, np.float64)
     tree = cKDTree(np.asarray(target, np.float64))
     tgt = tree.data
-    normals = _normals(tree) if config.point_to_plane else None
     T = np.eye(4) if init is None else np.asarray(init, np.float64).copy()
     prev_err, it, dist, ok = np.inf, 0, np.zeros(0), np.zeros(len(src), bool)
     for it in range(1, config.max_iterations + 1):
         moved = src @ T[:3, :3].T + T[:3, 3]
         dist, idx = tree.query(moved, distance_upper_bound=config.max_distance_m)
         ok = np.isfinite(dist)
-        if ok.sum() < 6:
+        if ok.sum() < 3:
             break
-        if normals is None:
-            step = _kabsch(moved[ok], tgt[idx[ok]])
-        else:
-            step = _point_to_plane_step(moved[ok], tgt[idx[ok]], normals[idx[ok]])
-        T = step @ T
+        T = _kabsch(moved[ok], tgt[idx[ok]]) @ T
         err = float(dist[ok].mean())
         if abs(prev_err - err) < config.tolerance_m:
             break

@@ -30,7 +30,7 @@ from workbench.errors import DecodeError, InputError, SourceNotFoundError
 from workbench.eval.baselines import EvalFrame, Method, PointGT
 from workbench.eval.metrics import FlowStats, MetricsConfig, estimate_road, point_flow, region_mask
 
-__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods",
+__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods", "simulate_benchmark",
            "evaluate", "gt_from_boxes"]
 
 
@@ -311,3 +311,23 @@ def build_methods(weights: dict[str, str | os.PathLike] | None = None,
         oracle_grid = methods[0].grid if methods else GridConfig()
     methods += [make_baseline(b, grid=oracle_grid) for b in baselines]
     return methods
+
+
+def simulate_benchmark(folder: str | os.PathLike, count: int, *, duration_s: float | None = None,
+                       first_seed: int = 0) -> list[Path]:
+    """`count` logs of the simulator's `benchmark` preset (held-out seed stream, unseen classes
+    weighted up) in `folder`, seeds `first_seed`...; a log already there is reused."""
+    from workbench.sim import preset_config, simulate_log
+
+    if count < 1:
+        raise InputError(f"the benchmark needs at least one log, got {count}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for seed in range(first_seed, first_seed + count):
+        tag = "" if duration_s is None else f"-{duration_s:g}s"
+        path = folder / f"benchmark-{seed:03d}{tag}.mcap"
+        if not path.is_file():
+            simulate_log(preset_config("benchmark", seed=seed, duration_s=duration_s), path)
+        paths.append(path)
+    return paths

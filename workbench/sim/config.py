@@ -12,6 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
+from readers.writer import Compression
 from workbench.errors import ConfigError
 
 __all__ = [
@@ -188,6 +189,8 @@ class SimConfig:
     ego: EgoConfig = field(default_factory=EgoConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     encoding: Encoding = Encoding.ROS2
+    # zstd (default) gives ~30 % smaller logs; lz4 costs ~3x less CPU to write.
+    compression: Compression = Compression.ZSTD
     # Movers are posed at this many instants per sweep (see lidar.py); the ego is exact per column.
     time_slices: int = 36
     tf_rate_hz: float = 100.0

@@ -53,8 +53,11 @@ def gt_boxes(scene: Scene, t_s: float, world_from_sensor: np.ndarray,
 
 
 def detections(boxes: list[Box], points_per_id: np.ndarray, cfg: DetectorConfig,
-               rng: np.random.Generator) -> list[Box]:
-    """Noisy detections of the labelled classes among `boxes` (`points_per_id[id]` points)."""
+               rng: np.random.Generator, ground_z_m: float = -1.8) -> list[Box]:
+    """Noisy detections of the labelled classes among `boxes` (`points_per_id[id]` points).
+
+    False positives stand on the plane z = `ground_z_m` of the sensor frame.
+    """
     out: list[Box] = []
     for b in boxes:
         cls = _DETECTED_AS.get(b.cls)
@@ -78,7 +81,7 @@ def detections(boxes: list[Box], points_per_id: np.ndarray, cfg: DetectorConfig,
         r, a = rng.uniform(5, cfg.max_range_m * 0.8), rng.uniform(-np.pi, np.pi)
         size = np.array([4.4, 1.8, 1.5]) if cls == "car" else np.array([0.6, 0.6, 1.7])
         out.append(Box(id=len(out), cls=cls,
-                       center=np.array([r * np.cos(a), r * np.sin(a), -1.8 + size[2] / 2]),
+                       center=np.array([r * np.cos(a), r * np.sin(a), ground_z_m + size[2] / 2]),
                        size=size * np.exp(rng.normal(0, 0.1, 3)), yaw=float(rng.uniform(-3, 3)),
                        velocity=None, score=float(rng.uniform(0.3, 0.6))))
     return out

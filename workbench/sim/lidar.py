@@ -4,7 +4,7 @@ Timing model (the skew that untwisting corrects): column `c` fires at `c / C` of
 after the scan start (the header stamp). Each column's ray origins and directions come from the
 ego pose at its own fire time, exactly. Movers are posed at `time_slices` instants per sweep
 (the middle of each slice of columns), which bounds the error on a mover at
-`speed * period / (2 * time_slices)`: 2.8 mm at 20 m/s with 36 slices at 10 Hz.
+`speed * period / (2 * time_slices)`: 2.8 cm at 20 m/s with 36 slices at 10 Hz.
 
 Culling: every primitive's oriented box is projected into the sensor frame (scan-middle pose,
 padded for the ego's and the mover's motion during the sweep) to a window of columns x beams;
@@ -108,7 +108,8 @@ def _windows(p: Prims, half: np.ndarray, sensor_from_world: np.ndarray, pad_az, 
     # Horizontal distance from the sensor to the footprint (in the primitive's frame).
     sensor_w = invert(sensor_from_world)[:3, 3]
     q = sensor_w[None, :2] - p.center[:, :2]
-    qx, qy = np.abs(c[:, 0] * q[:, 0] + s[:, 0] * q[:, 1]), np.abs(c[:, 0] * q[:, 1] - s[:, 0] * q[:, 0])
+    qx = np.abs(c[:, 0] * q[:, 0] + s[:, 0] * q[:, 1])
+    qy = np.abs(c[:, 0] * q[:, 1] - s[:, 0] * q[:, 0])
     rho_min = np.hypot(np.maximum(qx - half[:, 0], 0), np.maximum(qy - half[:, 1], 0))
     rho_max = np.hypot(cs[..., 0], cs[..., 1]).max(axis=1)
     zmin, zmax = cs[..., 2].min(axis=1), cs[..., 2].max(axis=1)

@@ -31,7 +31,7 @@ from readers.groundtruth import (
 )
 from readers.ros2_encode import pointcloud2, transform_stamped
 from readers.transforms import to_quat_xyzw
-from readers.writer import Compression, LogWriter, atomic_path
+from readers.writer import LogWriter, atomic_path
 from workbench.sim.config import Encoding, SimConfig, config_to_json
 from workbench.sim.labels import detections, gt_boxes, object_classes
 from workbench.sim.lidar import SweepPoints, make_scan, simulate_sweep
@@ -157,7 +157,7 @@ def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
     total_points = 0
     # One writer thread: sweep k is encoded, compressed and written while sweep k + 1 is ray
     # cast (numpy and zstd release the GIL). Writes keep their order, so bytes stay the same.
-    with LogWriter(path, overwrite=overwrite, compression=Compression.ZSTD) as w, \
+    with LogWriter(path, overwrite=overwrite, compression=config.compression) as w, \
             ThreadPoolExecutor(max_workers=1) as pool:
         out = _Out(w, config.encoding)
         w.add_metadata(METADATA_NAME, {
@@ -193,7 +193,8 @@ def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
             sp = simulate_sweep(scene, scan, t_s, rng_sensor)
             boxes = gt_boxes(scene, t_s, sp.world_from_sensor, sensor.max_range_m)
             counts = np.bincount(sp.owner + 1, minlength=len(classes) + 1)
-            dets = detections(boxes, counts, config.detector, rng_detect)
+            dets = detections(boxes, counts, config.detector, rng_detect,
+                              -float(sensor.mount_xyz_m[2]))
             if pending is not None:
                 pending.result()  # at most one sweep in flight; re-raises a writer error
             pending = pool.submit(write_sweep, stamp_ns, sp, boxes, dets)

@@ -48,7 +48,10 @@ class Movers:
         return len(self.classes)
 
     def states(self, ground: Ground, t_s: np.ndarray) -> dict[str, np.ndarray]:
-        """Box states at times `t_s` (T,): x, y, z (box centre), yaw, vx, vy, vz, yaw_rate (M, T)."""
+        """Box states at times `t_s` (T,): x, y, z (box centre), yaw, vx, vy, vz, yaw_rate.
+
+        Each (M, T); world frame, m, rad, m/s, rad/s.
+        """
         st = self.traj.at(t_s)
         gx, gy = ground.gradient(st["x"], st["y"])
         st["z"] = ground.height(st["x"], st["y"]) + self.sizes_m[:, 2:3] / 2

@@ -176,7 +176,8 @@ def integrate(paths: list[Path], plans: list[SpeedPlan], t_start_s: float, t_end
     rows = np.arange(a)
     for j in range(k):  # time loop, vectorised over agents
         s_hist[:, j], v_hist[:, j] = s, v
-        lim = limits[rows, np.minimum((s / ds_m).astype(int), n - 1)]
+        j0 = np.minimum((s / ds_m).astype(int), n - 2)
+        lim = np.minimum(limits[rows, j0], limits[rows, j0 + 1])  # the next cell too: brake early
         goal = np.minimum(targets[:, j], lim)
         v_new = np.maximum(v + np.clip(goal - v, -dec, acc), 0.0)
         s = s + 0.5 * (v + v_new) * dt_s  # trapezoid: consistent with interpolating v linearly

@@ -134,7 +134,8 @@ class Ground:
         """True on painted lines: a centre line and dashed lane dividers, not in junctions."""
         P, w = self.pitch_m, self.road_half_m
         lx, ly = x - np.round(x / P) * P, y - np.round(y / P) * P
-        on_x_road, on_y_road = (np.abs(ly) < w) & (np.abs(lx) > w), (np.abs(lx) < w) & (np.abs(ly) > w)
+        on_x_road = (np.abs(ly) < w) & (np.abs(lx) > w)
+        on_y_road = (np.abs(lx) < w) & (np.abs(ly) > w)
         dash_x, dash_y = x - np.floor(x / 9.0) * 9.0 < 3.0, y - np.floor(y / 9.0) * 9.0 < 3.0
         line_x = (np.abs(ly) < 0.08) | ((np.abs(np.abs(ly) - 3.5) < 0.07) & dash_x)
         line_y = (np.abs(lx) < 0.08) | ((np.abs(np.abs(lx) - 3.5) < 0.07) & dash_y)

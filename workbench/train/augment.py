@@ -19,7 +19,8 @@ import numpy as np
 
 from workbench.labels import LabelBoxes
 
-__all__ = ["SequenceSample", "augment_sequence", "random_augmentation", "similarity"]
+__all__ = ["SequenceSample", "augment_boxes", "augment_sequence", "random_augmentation",
+           "similarity"]
 
 
 @dataclass(frozen=True)
@@ -66,16 +67,20 @@ def augment_sequence(sample: SequenceSample, rotation_rad: float, scale: float) 
         points.append(q)
     poses = world_scale @ sample.world_from_sensor @ m_inv  # (T, 4, 4)
 
-    b = sample.boxes
-    r2 = m[:2, :2]  # s R in the plane
-    boxes = LabelBoxes(
-        center=b.center @ m[:3, :3].T,
-        size=b.size * scale,
-        yaw=b.yaw + rotation_rad,
-        velocity=b.velocity @ r2.T,
-        yaw_rate=b.yaw_rate.copy(),
-    )
+    boxes = augment_boxes(sample.boxes, rotation_rad, scale)
     return replace(sample, points=tuple(points), world_from_sensor=poses, boxes=boxes)
+
+
+def augment_boxes(boxes: LabelBoxes, rotation_rad: float, scale: float) -> LabelBoxes:
+    """Label boxes seen through `M = [scale R_z(rotation_rad) | 0]`."""
+    m = similarity(rotation_rad, scale)
+    return LabelBoxes(
+        center=boxes.center @ m[:3, :3].T,
+        size=boxes.size * scale,
+        yaw=boxes.yaw + rotation_rad,
+        velocity=boxes.velocity @ m[:2, :2].T,  # s R in the plane
+        yaw_rate=boxes.yaw_rate.copy(),
+    )
 
 
 def random_augmentation(rng: np.random.Generator, rotation_max_rad: float,

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from workbench.grid import GridConfig, crop_like
-from workbench.labels import DYNAMIC_THRESHOLD_MPS, Labels, rasterize_labels
+from workbench.labels import DYNAMIC_THRESHOLD_MPS, LabelBoxes, Labels, rasterize_labels
 from workbench.train.augment import SequenceSample
 
 __all__ = ["Batch", "choose_crop", "make_batch"]
@@ -47,20 +47,19 @@ class Batch:
 
 
 def choose_crop(rng: np.random.Generator, grid: GridConfig, crop_m: float,
-                samples: list[SequenceSample], *, mover_prob: float = 0.5,
+                boxes: list[LabelBoxes], *, mover_prob: float = 0.5,
                 dynamic_threshold_mps: float = DYNAMIC_THRESHOLD_MPS) -> GridConfig:
     """A `crop_m` x `crop_m` grid inside `grid` (same cells and layers).
 
     With probability `mover_prob` it is centred (with jitter of a quarter crop) on a random moving
-    label box of the samples, else uniformly; either way it stays inside `grid`.
+    box among `boxes` (the samples' label boxes), else uniformly; either way it stays inside `grid`.
     """
     half = crop_m / 2
     lo = np.array([grid.x_min_m + half, grid.y_min_m + half])
     hi = np.array([grid.x_max_m - half, grid.y_max_m - half])
     if (hi < lo).any():
         return grid  # the crop is at least the whole grid
-    movers = [s.boxes.center[np.hypot(*s.boxes.velocity.T) > dynamic_threshold_mps, :2]
-              for s in samples]
+    movers = [b.center[np.hypot(*b.velocity.T) > dynamic_threshold_mps, :2] for b in boxes]
     movers = np.concatenate(movers) if movers else np.zeros((0, 2))
     movers = movers[((movers >= [grid.x_min_m, grid.y_min_m])
                      & (movers <= [grid.x_max_m, grid.y_max_m])).all(axis=1)]

@@ -248,11 +248,23 @@ class LogCache:
         consecutive = bad[ends] - bad[ends - (T - 1)] == 0
         return ends[consecutive & self.labelled[ends]]
 
-    def points(self, s: int) -> np.ndarray:
-        """(N, C) float32 points of sweep s in its sensor frame, columns in `meta["fields"]`."""
+    def _rows(self, s: int, disc: tuple[float, float, float] | None) -> np.ndarray:
+        """Point indices of sweep s, all of them or those within the disc (x, y, radius) m."""
         a, b = self.offsets[s], self.offsets[s + 1]
-        xyz = self._xyz[a:b].astype(np.float32) * np.float32(XYZ_STEP_M)
-        return np.concatenate([xyz, np.asarray(self._feat[a:b])], axis=1)
+        if disc is None:
+            return np.arange(a, b)
+        cx, cy, r = disc
+        # Compare in the int16 units: no float copy of the points that are thrown away.
+        xy = self._xyz[a:b, :2].astype(np.float32)
+        d2 = (xy[:, 0] - cx / XYZ_STEP_M) ** 2 + (xy[:, 1] - cy / XYZ_STEP_M) ** 2
+        return a + np.flatnonzero(d2 <= (r / XYZ_STEP_M) ** 2)
+
+    def points(self, s: int, disc: tuple[float, float, float] | None = None) -> np.ndarray:
+        """(N, C) float32 points of sweep s in its sensor frame, columns in `meta["fields"]`;
+        only those within `disc` (x, y, radius in m) when given."""
+        rows = self._rows(s, disc)
+        xyz = self._xyz[rows].astype(np.float32) * np.float32(XYZ_STEP_M)
+        return np.concatenate([xyz, np.asarray(self._feat[rows])], axis=1)
 
     def boxes(self, s: int) -> LabelBoxes:
         a, b = self._box_off[s], self._box_off[s + 1]
@@ -261,12 +273,13 @@ class LogCache:
                           yaw=bx["box_yaw"][a:b], velocity=bx["box_velocity"][a:b],
                           yaw_rate=bx["box_yaw_rate"][a:b])
 
-    def sample(self, end: int, T: int) -> SequenceSample:
-        """The T sweeps ending at `end`, with the last one's boxes and mover flags."""
+    def sample(self, end: int, T: int, disc: tuple[float, float, float] | None = None
+               ) -> SequenceSample:
+        """The T sweeps ending at `end`, with the last one's boxes and mover flags; points only
+        within `disc` (x, y, radius in m, the same in every sweep's own frame) when given."""
         idx = range(end - T + 1, end + 1)
-        a, b = self.offsets[end], self.offsets[end + 1]
-        mover = np.asarray(self._mover[a:b]).astype(bool)
-        return SequenceSample(points=tuple(self.points(s) for s in idx),
+        mover = np.asarray(self._mover[self._rows(end, disc)]).astype(bool)
+        return SequenceSample(points=tuple(self.points(s, disc) for s in idx),
                               world_from_sensor=self.world_from_sensor[list(idx)].copy(),
                               boxes=self.boxes(end),
                               ignore_points=mover if mover.any() else None)
@@ -289,6 +302,10 @@ class TrainingSet:
     def __len__(self) -> int:
         return len(self._windows)
 
-    def sample(self, rng: np.random.Generator, n: int) -> list[SequenceSample]:
+    def pick(self, rng: np.random.Generator, n: int) -> list[tuple[LogCache, int]]:
+        """n random windows as (log cache, end sweep index)."""
         picks = self._windows[rng.integers(len(self._windows), size=n)]
-        return [self.caches[k].sample(int(e), self.T) for k, e in picks]
+        return [(self.caches[k], int(e)) for k, e in picks]
+
+    def sample(self, rng: np.random.Generator, n: int) -> list[SequenceSample]:
+        return [cache.sample(end, self.T) for cache, end in self.pick(rng, n)]

@@ -24,7 +24,8 @@ import torch
 from readers.groundtruth import LABELLED_CLASSES
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.labels import DYNAMIC_THRESHOLD_MPS
-from workbench.train.augment import augment_sequence, random_augmentation
+from workbench.train.augment import (augment_boxes, augment_sequence, random_augmentation,
+                                     similarity)
 from workbench.train.batch import Batch, choose_crop, make_batch
 from workbench.train.dataset import CacheSpec, LabelSource, LogCache, TrainingSet, cache_log
 from workbench.train.state import (latest_state, load_optimizer_state, prune_checkpoints,
@@ -105,12 +106,23 @@ class TrainResult:
 
 
 def _batch(data: TrainingSet, grid, config: TrainConfig, step: int) -> Batch:
+    """Step `step`'s batch: windows, augmentations, a crop chosen on the augmented boxes, then only
+    the points that can fall in the crop are read, augmented, cropped and labelled."""
     rng = np.random.default_rng([config.seed, 0 if config.fixed_batch else step])
-    samples = [augment_sequence(s, *random_augmentation(rng, config.rotation_max_rad,
-                                                         (config.scale_min, config.scale_max)))
-               for s in data.sample(rng, config.batch_size)]
-    crop = choose_crop(rng, grid, config.crop_m, samples, mover_prob=config.mover_crop_prob,
+    picks = data.pick(rng, config.batch_size)
+    augs = [random_augmentation(rng, config.rotation_max_rad, (config.scale_min, config.scale_max))
+            for _ in picks]
+    boxes = [augment_boxes(cache.boxes(end), *aug) for (cache, end), aug in zip(picks, augs)]
+    crop = choose_crop(rng, grid, config.crop_m, boxes, mover_prob=config.mover_crop_prob,
                        dynamic_threshold_mps=config.dynamic_threshold_mps)
+    centre = np.array([(crop.x_min_m + crop.x_max_m) / 2, (crop.y_min_m + crop.y_max_m) / 2, 0.0])
+    reach = math.hypot(crop.x_max_m - crop.x_min_m, crop.y_max_m - crop.y_min_m) / 2 + crop.cell_m
+    samples = []
+    for (cache, end), (theta, scale) in zip(picks, augs):
+        # The crop's circumscribed disc, taken back through M^-1 into the unaugmented frame.
+        c = similarity(-theta, 1.0 / scale)[:3, :3] @ centre
+        raw = cache.sample(end, data.T, disc=(float(c[0]), float(c[1]), reach / scale))
+        samples.append(augment_sequence(raw, theta, scale))
     return make_batch(samples, crop, dynamic_threshold_mps=config.dynamic_threshold_mps)
 
 
@@ -159,10 +171,22 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     logs = [Path(p) for p in logs]
     if not logs:
         raise ConfigError("train needs at least one log")
-    if config.num_threads:
-        torch.set_num_threads(config.num_threads)
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' asked for, but torch sees no CUDA device")
+    previous_threads = torch.get_num_threads()
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
+    try:
+        return _train(config, logs, out_dir, model_config, resume, progress)
+    finally:
+        torch.set_num_threads(previous_threads)  # a library call leaves the process as it was
+
+
+def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, resume: bool,
+           progress: bool) -> TrainResult:
+    from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
+    from workbench.model.loss import amdnet_loss
+
     device = torch.device(config.device)
 
     state = latest_state(out_dir) if out_dir.is_dir() else None

@@ -1,0 +1,90 @@
+"""Rich rendering of a batch: the live progress line, the final report and the status table."""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+__all__ = ["batch_progress", "print_report", "print_status"]
+
+_STYLE = {"done": "green", "failed": "red", "quarantined": "yellow", "pending": "cyan",
+          "running": "blue"}
+
+
+def _eta(s: float | None) -> str:
+    if s is None:
+        return "--:--"
+    m, s = divmod(int(s), 60)
+    return f"{m // 60}:{m % 60:02d}:{s:02d}"
+
+
+@contextlib.contextmanager
+def batch_progress(*, enabled: bool = True) -> Iterator:
+    """Yields a `progress(BatchProgress)` callback (None when disabled)."""
+    if not enabled:
+        yield None
+        return
+    columns = (TextColumn("batch"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("done {task.fields[done]} · failed {task.fields[failed]} · "
+                          "pending {task.fields[pending]} · {task.fields[sps]:.1f} sweeps/s · "
+                          "ETA {task.fields[eta]}"), TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        task = bar.add_task("batch", total=None, done=0, failed=0, pending=0, sps=0.0, eta="--")
+
+        def update(p) -> None:
+            bar.update(task, completed=p.done + p.failed, total=p.total, done=p.done,
+                       failed=p.failed, pending=p.pending, sps=p.sweeps_per_s, eta=_eta(p.eta_s))
+
+        yield update
+
+
+def print_report(report) -> None:
+    console = Console()
+    if report.dry_run:
+        table = Table(title=f"dry run: {report.total} logs -> {report.out}")
+        for col in ("input", "key", "output", "action", "ledger status"):
+            table.add_column(col)
+        for j in report.jobs:
+            table.add_row(j["input"], j["key"], j["output"], j["action"], j["status"])
+        console.print(table)
+        return
+    table = Table(title=f"batch -> {report.out}")
+    for col in ("input", "status", "attempts", "sweeps", "error"):
+        table.add_column(col)
+    for j in report.jobs:
+        err = f"{j['error_class']}: {j['error'].strip().splitlines()[-1] if j['error'] else ''}" \
+            if j["error_class"] else ""
+        table.add_row(j["input"], f"[{_STYLE.get(j['status'], '')}]{j['status']}[/]",
+                      str(j["attempts"]), str(j["sweeps"]), err[:120])
+    console.print(table)
+    counts = ", ".join(f"{k}: {v}" for k, v in sorted(report.counts.items()))
+    skipped = report.actions.get("skip-done", 0) + report.actions.get("adopt-done", 0)
+    console.print(f"{report.total} logs ({counts}); {skipped} already done; {report.ran} "
+                  f"attempts run on {report.workers} {report.engine} workers; {report.sweeps} "
+                  f"sweeps in {report.seconds:.1f} s ({report.sweeps_per_s:.1f} sweeps/s)")
+    if report.report_path:
+        console.print(f"report: {report.report_path}")
+
+
+def print_status(status) -> None:
+    console = Console()
+    table = Table(title=f"batch status: {status.out}")
+    table.add_column("status")
+    table.add_column("logs", justify="right")
+    for k, v in status.counts.items():
+        table.add_row(f"[{_STYLE.get(k, '')}]{k}[/]", str(v))
+    table.add_row("total", str(status.total))
+    console.print(table)
+    console.print(f"{status.sweeps} sweeps annotated; ledger {status.ledger}")
+    if status.problems:
+        probs = Table(title="failed and quarantined")
+        for col in ("input", "status", "attempts", "error"):
+            probs.add_column(col)
+        for p in status.problems:
+            probs.add_row(p["input"], p["status"], str(p["attempts"]),
+                          f"{p['error_class']}: {' '.join(p['error'])}"[:120])
+        console.print(probs)

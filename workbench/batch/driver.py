@@ -1,0 +1,279 @@
+"""`run_batch`: plan, dispatch to an engine, apply the retry policy, record, report.
+
+The driver is the only writer of the ledger. Retry policy per outcome:
+- done: recorded done (the worker has already published output and sidecar).
+- DeterministicError: quarantined, never retried.
+- TransientError / I/O: retried after `backoff_s * 2**(attempt-1)` (capped at
+  `backoff_max_s`) until `max_attempts` attempts, then failed.
+- a worker crash: retried until `max_crashes` crashes, then quarantined.
+- a bug (any other exception): failed with its traceback; the batch goes on, and the
+  report and exit status say so loudly.
+
+Killed with -9 at any point, the next run finds the jobs left `running`, puts them back to
+pending, and the plan skips or adopts every job whose output and sidecar are published.
+"""
+
+from __future__ import annotations
+
+import enum
+import heapq
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+from workbench.annotate import AnnotateConfig
+from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status
+from workbench.batch.ledger import Ledger, LEDGER_NAME
+from workbench.batch.plan import Action, PlannedJob, plan_jobs, resolve_weights
+from workbench.batch.sources import is_s3, resolve_sources
+from workbench.batch.store import default_state_dir, open_store
+from workbench.batch.worker import fault_env
+from workbench.errors import ConfigError
+
+__all__ = ["EngineKind", "BatchConfig", "BatchProgress", "BatchReport", "run_batch"]
+
+
+class EngineKind(str, enum.Enum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    out: str  # output folder: a local path or s3://bucket/prefix
+    workers: int | None = None  # local: the cores; ray: one actor per GPU or CPU
+    engine: EngineKind = EngineKind.LOCAL
+    address: str | None = None  # ray: None starts a local cluster, "auto", "ray://host:port"
+    weights: str | None = None
+    annotate: AnnotateConfig = AnnotateConfig()
+    retry_failed: bool = False
+    force: bool = False
+    dry_run: bool = False
+    max_attempts: int = 3  # transient errors
+    max_crashes: int = 2
+    backoff_s: float = 1.0
+    backoff_max_s: float = 60.0
+    state_dir: str | None = None  # ledger, lock, report (default: <out>/.batch or a cache)
+    digest_threads: int = 4
+
+
+@dataclass
+class BatchProgress:
+    total: int
+    done: int = 0
+    failed: int = 0  # failed + quarantined
+    running: int = 0
+    skipped: int = 0  # already done before this run
+    sweeps: int = 0
+    elapsed_s: float = 0.0
+    finished_this_run: int = 0
+
+    @property
+    def pending(self) -> int:
+        return self.total - self.done - self.failed - self.running
+
+    @property
+    def sweeps_per_s(self) -> float:
+        return self.sweeps / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    @property
+    def eta_s(self) -> float | None:
+        if self.finished_this_run == 0:
+            return None
+        rate = self.finished_this_run / self.elapsed_s
+        return (self.pending + self.running) / rate
+
+
+@dataclass
+class BatchReport:
+    out: str
+    engine: str
+    workers: int
+    dry_run: bool
+    started_at: float
+    seconds: float = 0.0
+    total: int = 0
+    counts: dict[str, int] = field(default_factory=dict)  # status -> logs of this batch
+    actions: dict[str, int] = field(default_factory=dict)  # plan action -> logs
+    ran: int = 0  # attempts started this run
+    sweeps: int = 0  # annotated this run
+    jobs: list[dict] = field(default_factory=list)
+    report_path: str = ""
+
+    @property
+    def sweeps_per_s(self) -> float:
+        return self.sweeps / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def ok(self) -> bool:
+        return all(j["status"] == Status.DONE.value for j in self.jobs) or self.dry_run
+
+    def to_json(self) -> str:
+        return json.dumps({**asdict(self), "sweeps_per_s": self.sweeps_per_s, "ok": self.ok},
+                          indent=2)
+
+
+def _make_engine(cfg: BatchConfig, weights: str, faults: dict[str, str]):
+    if cfg.engine is EngineKind.RAY:
+        from workbench.batch.ray_engine import RayEngine
+
+        return RayEngine(cfg.workers, weights=weights, device=cfg.annotate.device, faults=faults,
+                         address=cfg.address)
+    from workbench.batch.local import LocalEngine, cpu_count
+
+    return LocalEngine(cfg.workers or cpu_count(), weights=weights, device=cfg.annotate.device,
+                       faults=faults)
+
+
+def _clean_staging(out: str) -> None:
+    """Leftovers of killed workers (ours: the lock is held, so none is alive)."""
+    if is_s3(out):
+        return
+    shutil.rmtree(Path(out) / ".batch" / "staging", ignore_errors=True)
+    for tmp in Path(out).glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+def run_batch(srcs: Sequence[str], config: BatchConfig,
+              progress: Callable[[BatchProgress], None] | None = None) -> BatchReport:
+    """Annotate every log of `srcs` into `config.out`; see the module docstring."""
+    if config.max_attempts < 1 or config.max_crashes < 1:
+        raise ConfigError(f"max_attempts and max_crashes must be >= 1, got "
+                          f"{config.max_attempts} and {config.max_crashes}")
+    if config.workers is not None and config.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {config.workers}")
+    t0 = time.time()
+    state = Path(config.state_dir) if config.state_dir else default_state_dir(config.out)
+    refs = resolve_sources(list(srcs), exclude=config.out)
+    weights, ckpt_sha = resolve_weights(config.weights)
+    store = open_store(config.out)
+    if config.dry_run:
+        ledger = (Ledger(state, lock=False, create=False)
+                  if (state / LEDGER_NAME).exists() else None)
+    else:
+        ledger = Ledger(state)
+    try:
+        if not config.dry_run:
+            ledger.requeue_interrupted()
+            _clean_staging(config.out)
+        plan = plan_jobs(refs, store=store, ledger=ledger, weights=weights,
+                         checkpoint_sha256=ckpt_sha, config=config.annotate,
+                         force=config.force, retry_failed=config.retry_failed,
+                         write=not config.dry_run, digest_threads=config.digest_threads)
+        report = BatchReport(out=store.uri_root, engine=config.engine.value,
+                             workers=config.workers or 0, dry_run=config.dry_run,
+                             started_at=t0, total=len(plan))
+        for p in plan:
+            report.actions[p.action.value] = report.actions.get(p.action.value, 0) + 1
+        if config.dry_run:
+            report.jobs = [{"input": p.job.input_uri, "key": p.job.key[:12],
+                            "output": p.job.output_name, "action": p.action.value,
+                            "status": p.previous or Status.PENDING.value} for p in plan]
+        else:
+            _dispatch(plan, config, ledger, weights, report, progress)
+            report.jobs = _job_rows(ledger, [p.job.key for p in plan])
+            for j in report.jobs:
+                report.counts[j["status"]] = report.counts.get(j["status"], 0) + 1
+        report.seconds = time.time() - t0
+        if not config.dry_run:
+            path = state / "report.json"
+            path.write_text(report.to_json())
+            report.report_path = str(path)
+        return report
+    finally:
+        if ledger is not None:
+            ledger.close()
+
+
+def _job_rows(ledger: Ledger, keys: list[str]) -> list[dict]:
+    rows = []
+    for k in keys:
+        r = ledger.get(k)
+        rows.append({"input": r["input_uri"], "key": k[:12], "status": r["status"],
+                     "attempts": r["attempts"], "crashes": r["crashes"],
+                     "error_kind": r["error_kind"], "error_class": r["error_class"],
+                     "error": r["error_message"], "output": r["output_uri"],
+                     "output_sha256": r["output_sha256"], "sweeps": r["sweeps"],
+                     "seconds": r["seconds"], "host": r["host"]})
+    return rows
+
+
+def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights: str,
+              report: BatchReport, progress) -> None:
+    prog = BatchProgress(total=len(plan))
+    queue: list[tuple[float, int, Job]] = []  # (not before, order, job)
+    for i, p in enumerate(plan):
+        if p.action in (Action.SKIP_DONE, Action.ADOPT):
+            prog.done += 1
+            prog.skipped += 1
+        elif p.action is Action.SKIP_FAILED:
+            prog.failed += 1
+        else:
+            ledger.upsert_pending(p.job)
+            if p.action is Action.RETRY or cfg.force:
+                ledger.reset_attempts(p.job.key)
+            queue.append((0.0, i, p.job))
+    heapq.heapify(queue)
+    if not queue:
+        if progress:
+            progress(prog)
+        return
+    engine = _make_engine(cfg, weights, fault_env())
+    report.workers = engine.workers
+    t_start = time.monotonic()
+    try:
+        while queue or engine.in_flight():
+            now = time.monotonic()
+            while queue and queue[0][0] <= now and engine.free_slots() > 0:
+                _, _, job = heapq.heappop(queue)
+                ledger.mark_running(job.key)
+                engine.submit(replace(job, attempt=ledger.get(job.key)["attempts"]))
+                report.ran += 1
+                prog.running += 1
+            wait = 0.5 if not queue else max(0.01, min(0.5, queue[0][0] - now))
+            if not engine.in_flight():
+                time.sleep(wait)  # only backed-off retries are left
+            for job, outcome in engine.poll(wait):
+                prog.running -= 1
+                retry_at = _record(job, outcome, cfg, ledger, prog)
+                if retry_at is not None:
+                    heapq.heappush(queue, (retry_at, len(plan) + report.ran, job))
+                else:
+                    prog.finished_this_run += 1
+                if outcome.ok:
+                    report.sweeps += outcome.sweeps
+            prog.elapsed_s = time.monotonic() - t_start
+            if progress:
+                progress(prog)
+    finally:
+        engine.close()
+
+
+def _record(job: Job, o: JobOutcome, cfg: BatchConfig, ledger: Ledger,
+            prog: BatchProgress) -> float | None:
+    """Writes the outcome to the ledger; returns when to retry, or None when final."""
+    if o.ok:
+        ledger.mark_done(o)
+        prog.done += 1
+        prog.sweeps += o.sweeps
+        return None
+    row = ledger.get(job.key)
+    if o.error_kind is ErrorKind.CRASH:
+        crashes = int(o.summary.get("crashes", 1))
+        final = row["crashes"] + crashes >= cfg.max_crashes
+        ledger.mark_error(o, Status.QUARANTINED if final else Status.PENDING, crashes=crashes)
+        if not final:
+            return time.monotonic()
+    elif o.error_kind is ErrorKind.TRANSIENT and row["attempts"] < cfg.max_attempts:
+        ledger.mark_error(o, Status.PENDING)
+        delay = min(cfg.backoff_max_s, cfg.backoff_s * 2 ** (row["attempts"] - 1))
+        return time.monotonic() + delay
+    else:
+        status = (Status.QUARANTINED if o.error_kind is ErrorKind.DETERMINISTIC
+                  else Status.FAILED)
+        ledger.mark_error(o, status)
+    prog.failed += 1
+    return None

@@ -1,0 +1,126 @@
+"""The Ray engine: the same `run_job` in a pool of Ray Core actors (the `fleet` extra).
+
+Each actor loads the model once, from checkpoint bytes the driver puts in the object store
+(so cluster nodes need not see the driver's file system for the weights; inputs and outputs
+must still be reachable from every node: s3://, or a shared file system). An actor asks for
+one GPU when the cluster has GPUs (and then runs on cuda), else `cpus_per_actor` CPUs, and
+runs torch on that many threads.
+
+Fault tolerance is Ray's own, bounded: an actor that dies (its node removed, a crash, an OOM
+kill) is restarted up to `max_restarts` times and its task retried up to `max_task_retries`
+times. When Ray gives up, the job comes back as a crash counting `max_task_retries + 1`
+attempts, and the actor is replaced so the pool keeps its size.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from workbench.batch.jobs import Job, JobOutcome
+from workbench.batch.local import crash_outcome
+from workbench.errors import MissingDependencyError
+
+__all__ = ["RayEngine", "import_ray"]
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise MissingDependencyError("--engine ray needs Ray: pip install 'motion-workbench[fleet]'"
+                                     ) from None
+    return ray
+
+
+class _Annotator:
+    """Actor body: one model, many logs."""
+
+    def __init__(self, weights_name: str, weights_bytes: bytes, device: str, threads: int,
+                 faults: dict[str, str]) -> None:
+        from workbench.batch.worker import init_worker
+
+        d = Path(tempfile.mkdtemp(prefix="workbench-ray-"))
+        path = d / weights_name  # same name and bytes: the same sha256 in the output metadata
+        path.write_bytes(weights_bytes)
+        init_worker(str(path), device, threads, faults, die_with_parent=False)
+
+    def run(self, job: Job) -> JobOutcome:
+        from workbench.batch.worker import run_job
+
+        return run_job(job)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class RayEngine:
+    name = "ray"
+
+    def __init__(self, workers: int | None, *, weights: str, device: str = "cpu",
+                 faults: dict[str, str] | None = None, address: str | None = None,
+                 cpus_per_actor: int = 1, max_restarts: int = 2,
+                 max_task_retries: int = 1) -> None:
+        ray = import_ray()
+        self._ray = ray
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        resources = ray.cluster_resources()
+        gpus = int(resources.get("GPU", 0))
+        self.workers = workers or (gpus if gpus else max(1, int(resources.get("CPU", 1)) // cpus_per_actor))
+        self._max_task_retries = max_task_retries
+        opts = dict(max_restarts=max_restarts, max_task_retries=max_task_retries,
+                    num_cpus=cpus_per_actor, num_gpus=1 if gpus else 0)
+        self._actor_cls = ray.remote(_Annotator).options(**opts)
+        self._args = (Path(weights).name, ray.put(Path(weights).read_bytes()),
+                      "cuda" if gpus else device, cpus_per_actor, faults or {})
+        self._idle = [self._new_actor() for _ in range(self.workers)]
+        self._inflight: dict = {}  # ObjectRef -> (job, actor)
+
+    def _new_actor(self):
+        return self._actor_cls.remote(*self._args)
+
+    def free_slots(self) -> int:
+        return len(self._idle)
+
+    def in_flight(self) -> int:
+        return len(self._inflight)
+
+    def submit(self, job: Job) -> None:
+        actor = self._idle.pop()
+        self._inflight[actor.run.remote(job)] = (job, actor)
+
+    def poll(self, timeout: float) -> list[tuple[Job, JobOutcome]]:
+        ray = self._ray
+        if not self._inflight:
+            return []
+        ready, _ = ray.wait(list(self._inflight), num_returns=len(self._inflight),
+                            timeout=timeout)
+        results = []
+        for ref in ready:
+            job, actor = self._inflight.pop(ref)
+            try:
+                results.append((job, ray.get(ref)))
+                self._idle.append(actor)
+            except ray.exceptions.RayTaskError:
+                raise  # run_job returns every error as an outcome: this is a bug of ours
+            except (ray.exceptions.RayActorError, ray.exceptions.OutOfMemoryError,
+                    ray.exceptions.NodeDiedError) as e:
+                results.append((job, crash_outcome(
+                    job, f"the Ray actor died after {self._max_task_retries} retries: "
+                         f"{type(e).__name__}: {str(e)[:500]}",
+                    crashes=self._max_task_retries + 1)))
+                ray.kill(actor, no_restart=True)
+                self._idle.append(self._new_actor())
+        return results
+
+    def close(self) -> None:
+        for actor in self._idle:
+            self._ray.kill(actor, no_restart=True)
+        for _, actor in self._inflight.values():
+            self._ray.kill(actor, no_restart=True)
+        self._idle, self._inflight = [], {}
+        if self._owns_ray:
+            self._ray.shutdown()
