@@ -63,41 +63,46 @@ def main() -> None:
     rng = np.random.default_rng(0)
 
     if args.log is not None:
-        from workbench.train.loop import _load_data
+        from workbench.train.loop import _batch, _load_data
 
         data = _load_data(cfg, model_cfg, [args.log], Path(tempfile.mkdtemp()))
-        draw = lambda: data.sample(rng, args.batch)  # noqa: E731
+        make = lambda i: _batch(data, model_cfg.grid, cfg, i)  # noqa: E731  the loop's own path
         source = f"log {args.log.name}"
     else:
         pool = _kitti_samples(cfg.num_sweeps)
-        draw = lambda: [pool[i] for i in rng.integers(len(pool), size=args.batch)]  # noqa: E731
+
+        def make(i: int):
+            samples = [augment_sequence(pool[k], *random_augmentation(
+                rng, cfg.rotation_max_rad, (cfg.scale_min, cfg.scale_max)))
+                for k in rng.integers(len(pool), size=args.batch)]
+            crop = choose_crop(rng, model_cfg.grid, cfg.crop_m, [s.boxes for s in samples],
+                               mover_prob=cfg.mover_crop_prob)
+            return make_batch(samples, crop)
         source = "KITTI sweeps"
 
-    prep, step, n_pts = [], [], []
+    prep, step, cpu, n_pts = [], [], [], []
     for i in range(args.steps + 2):
-        t0 = time.perf_counter()
-        samples = [augment_sequence(s, *random_augmentation(rng, cfg.rotation_max_rad,
-                                                             (cfg.scale_min, cfg.scale_max)))
-                   for s in draw()]
-        crop = choose_crop(rng, model_cfg.grid, cfg.crop_m, [s.boxes for s in samples],
-                           mover_prob=cfg.mover_crop_prob)
-        batch = make_batch(samples, crop)
+        t0, c0 = time.perf_counter(), time.process_time()
+        batch = make(i + 1)
         t1 = time.perf_counter()
         out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
         loss = amdnet_loss(out, batch.labels).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if i >= 2:
             prep.append(t1 - t0)
             step.append(t2 - t1)
+            cpu.append(c2 - c0)
             n_pts.append(sum(len(p) for p in batch.points) / (args.batch * len(batch.points)))
     p, s = statistics.median(prep), statistics.median(step)
     print(f"{source}, batch {args.batch} x {cfg.num_sweeps} sweeps, {cfg.crop_m:g} m crops "
-          f"({crop.H}x{crop.W} cells), {statistics.mean(n_pts):.0f} points/sweep in the crop, "
+          f"({batch.grid.H}x{batch.grid.W} cells), {statistics.mean(n_pts):.0f} points/sweep in the crop, "
           f"{args.threads} threads")
     print(f"data prep {p:.3f} s   optimiser step {s:.3f} s   total {p + s:.3f} s/step")
+    print(f"process CPU time {statistics.median(cpu):.3f} s/step (a lower bound on the wall time "
+          f"of a {args.threads}-thread step: CPU / {args.threads} when the cores are free)")
     print(f"ratio data prep / optimiser step: {p / s:.3f}")
 
 

@@ -331,3 +331,27 @@ def test_training_on_a_simulated_log(tmp_path) -> None:
                       cache_dir=str(tmp_path / "cache"))
     r = train(cfg, [log], tmp_path / "run", model_config=_tiny_model(), progress=False)
     assert r.steps == 2 and all(np.isfinite(h["loss"]) for h in r.history)
+
+
+def test_reading_only_the_crop_disc_gives_the_same_batch(tiny_log, tmp_path) -> None:
+    """Points read through the crop's disc (taken back through the augmentation) make exactly the
+    batch that the whole sweeps make."""
+    from workbench.train.augment import augment_boxes, similarity
+    from workbench.train.dataset import CacheSpec, LogCache, cache_log
+
+    cache = LogCache(cache_log(tiny_log, tmp_path, CacheSpec(max_radius_m=30.0)))
+    theta, scale = 2.2, 1.03
+    crop = choose_crop(np.random.default_rng(0), GridConfig.square(12.0), 8.0,
+                       [augment_boxes(cache.boxes(8), theta, scale)], mover_prob=1.0)
+    centre = np.array([(crop.x_min_m + crop.x_max_m) / 2, (crop.y_min_m + crop.y_max_m) / 2, 0.0])
+    c = similarity(-theta, 1 / scale)[:3, :3] @ centre
+    disc = (c[0], c[1], (8.0 * math.sqrt(2) / 2 + 0.2) / scale)
+    full = make_batch([augment_sequence(cache.sample(8, 5), theta, scale)], crop)
+    part = make_batch([augment_sequence(cache.sample(8, 5, disc=disc), theta, scale)], crop)
+    assert len(cache.sample(8, 5, disc=disc).points[-1]) < len(cache.sample(8, 5).points[-1])
+    for a, b in zip(full.points, part.points):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    for name in ("velocity", "known", "dynamic", "ignore"):
+        np.testing.assert_array_equal(getattr(full.labels, name).numpy(),
+                                      getattr(part.labels, name).numpy())
+    assert full.labels.known.sum() > 0

@@ -251,6 +251,84 @@ def eval_cmd(
     typer.echo("wrote " + ", ".join(str(f) for f in files))
 
 
+@app.command("batch")
+def batch_cmd(
+    srcs: list[str] = typer.Argument(..., help="Logs: files, folders (recursive *.mcap), globs, "
+                                               "URI list files (.txt/.list), s3:// prefixes."),
+    out: Optional[str] = typer.Option(None, "--out", help="Output folder (local or s3://)."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1,
+                                          help="Worker processes / Ray actors (default: cores)."),
+    engine: str = typer.Option("local", "--engine", help="local | ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray: auto or ray://host:port "
+                                                                  "(default: a local cluster)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint (default: shipped)."),
+    retry_failed: bool = typer.Option(False, "--retry-failed",
+                                      help="Run failed and quarantined logs again."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="List what would be processed."),
+    force: bool = typer.Option(False, "--force", help="Redo logs that are already done."),
+    state_dir: Optional[Path] = typer.Option(None, "--state-dir",
+                                             help="Ledger folder (default OUT/.batch)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    json_report: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+):
+    """Annotate many logs into OUT, resumably: a re-run skips what is done.
+
+    `workbench batch status DIR` is `workbench batch-status DIR`. Exit code 0 when every log
+    is done, 3 when some failed or are quarantined (see `batch-status`), 2 on an error."""
+    if srcs[0] == "status" and out is None and not Path("status").exists():
+        return batch_status_cmd(srcs[1] if len(srcs) == 2 else _fail(ValueError(
+            "usage: workbench batch status DIR")), state_dir=state_dir, rebuild=False,
+            as_json=json_report)
+    from workbench.annotate import AnnotateConfig
+    from workbench.batch import BatchConfig, EngineKind, run_batch
+    from workbench.batch.display import batch_progress, print_report
+
+    if out is None:
+        raise typer.BadParameter("--out DIR is required")
+    try:
+        kind = EngineKind(engine)
+    except ValueError:
+        raise typer.BadParameter(f"--engine must be local or ray, got {engine!r}")
+    config = BatchConfig(out=out, workers=workers, engine=kind, address=address,
+                         weights=None if weights is None else str(weights),
+                         annotate=AnnotateConfig(), retry_failed=retry_failed, force=force,
+                         dry_run=dry_run, state_dir=None if state_dir is None else str(state_dir))
+    with batch_progress(enabled=not quiet and not json_report and not dry_run) as progress:
+        report = run_batch(srcs, config, progress=progress)
+    if json_report:
+        typer.echo(report.to_json())
+    else:
+        print_report(report)
+    if not report.ok:
+        raise typer.Exit(code=3)
+
+
+@app.command("batch-status")
+def batch_status_cmd(
+    out: str = typer.Argument(..., help="A batch output folder (or the s3:// URI)."),
+    state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Ledger folder."),
+    rebuild: bool = typer.Option(False, "--rebuild",
+                                 help="Rebuild a lost ledger from the done-sidecars first."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+):
+    """Summary table of a batch output folder's ledger (also `workbench batch status DIR`)."""
+    import json
+    from dataclasses import asdict
+
+    from workbench.batch import batch_status, rebuild_ledger
+    from workbench.batch.display import print_status
+
+    sd = None if state_dir is None else str(state_dir)
+    if rebuild:
+        n = rebuild_ledger(out, state_dir=sd)
+        typer.echo(f"rebuilt {n} done logs from their sidecars", err=True)
+    status = batch_status(out, state_dir=sd)
+    if as_json:
+        typer.echo(json.dumps({**asdict(status), "total": status.total}, indent=2))
+    else:
+        print_status(status)
+
+
 @import_app.command("kitti")
 def import_kitti_cmd(
     dataset_dir: Path = typer.Argument(..., help="KITTI odometry root (sequences/, poses/)."),
