@@ -31,13 +31,13 @@ def small_model(variant: Variant = Variant.RNN, seed: int = 0, **kw) -> AMDNet:
 
 
 def sweep(n: int = 400, seed: int = 0) -> np.ndarray:
-    """(n, 4) float32 x, y, z, intensity (0..255): a ground plane and a box, inside SMALL_GRID."""
+    """(n, 4) float32 x, y, z, intensity (0..1): a ground plane and a box, inside SMALL_GRID."""
     rng = np.random.default_rng(seed)
     ground = np.c_[rng.uniform(-3.1, 3.1, (n // 2, 2)), rng.normal(-1.7, 0.05, n // 2)]
     box = np.c_[rng.uniform(0.5, 1.5, (n - n // 2, 1)), rng.uniform(-1.0, 0.0, (n - n // 2, 1)),
                 rng.uniform(-1.7, 0.0, (n - n // 2, 1))]
     xyz = np.r_[ground, box]
-    return np.c_[xyz, rng.uniform(0, 255, n)].astype(np.float32)
+    return np.c_[xyz, rng.uniform(0, 1, n)].astype(np.float32)
 
 
 def poses(T: int, speed_mps: float = 5.0, yaw_rate: float = 0.2, dt: float = 0.1) -> np.ndarray:

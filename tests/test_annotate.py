@@ -3,9 +3,9 @@ decoders), damaged and bad input, chunk layout, rerun's MCAP import and the CLI.
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
+import struct
 import subprocess
 import sys
 import warnings
@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import torch
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
+from mcap.opcode import Opcode
+from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 
 from readers.ros2_encode import pointcloud2, transform_stamped
@@ -136,8 +137,12 @@ def _chunks(path):
             if isinstance(rec, Chunk):
                 data = lz4.frame.decompress(rec.data) if rec.compression == "lz4" else rec.data
                 assert rec.compression in ("lz4", ""), rec.compression
-                sizes = [len(m.data) for m in StreamReader(io.BytesIO(data), skip_magic=True).records
-                         if isinstance(m, Message)]
+                sizes, at = [], 0
+                while at < len(data):  # records: opcode u8, length u64, body
+                    opcode, length = struct.unpack_from("<BQ", data, at)
+                    if opcode == Opcode.MESSAGE:  # channel u16, sequence u32, 2 times u64, data
+                        sizes.append(length - 22)
+                    at += 9 + length
                 out.append((rec.compression, sizes))
     return out
 

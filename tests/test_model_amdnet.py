@@ -76,7 +76,7 @@ def test_masked_velocity_zeroes_static_cells():
 
 def test_intensity_is_scaled_into_unit_range():
     """Raw intensity is divided by intensity_scale and clipped to [0, 1] before the VFE."""
-    model = small_model()
+    model = small_model(intensity_scale=255.0)
     pts = torch.tensor([[0.1, 0.1, 0.1, 510.0], [0.5, 0.5, 0.1, 127.5]])
     v = model.voxelize(pts, torch.zeros(2, dtype=torch.int64), SMALL_GRID, 1)
     torch.testing.assert_close(v.features[:, 6], torch.tensor([1.0, 0.5]))

@@ -14,7 +14,8 @@ ROS 2 (`--encoding ros2`), for replay with ROS tools:
 - velocity grid: `sensor_msgs/PointCloud2` organised as the grid (height H, width W) with
   float32 x, y (cell centres), vx, vy, speed: RViz shows it as a cloud, and no float grid
   type exists in common ROS messages.
-- dynamic grid: `nav_msgs/OccupancyGrid`, p_dynamic as int8 0..100 (RViz's map display).
+- dynamic grid: `nav_msgs/OccupancyGrid`, p_dynamic as int8 0..100 (RViz's map display); row
+  i, column j is `workbench.grid`'s cell (i, j), origin at the grid's (x_min_m, y_min_m) corner.
 - points: `sensor_msgs/PointCloud2` with the input fields plus vx, vy (float32), dynamic (uint8).
 - objects: `visualization_msgs/MarkerArray`: DELETEALL, then a CUBE, an ARROW and a TEXT per object.
 """
@@ -22,6 +23,7 @@ ROS 2 (`--encoding ros2`), for replay with ROS tools:
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +33,11 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
+from mcap_ros2._dynamic import serialize_dynamic
+
 from readers import Sweep
 from readers.ros2_encode import header, pointcloud2
+from readers.ros2_msgdefs import msgdef
 from readers.transforms import from_xyz_yaw, to_quat_xyzw
 from readers.writer import LogWriter
 from workbench.frame import MotionFrame
@@ -70,6 +75,7 @@ def _packed(name: str, offset: int, dtype: int) -> PackedElementField:
     return PackedElementField(name=name, offset=offset, type=dtype)
 
 
+_OCCUPANCY = "nav_msgs/msg/OccupancyGrid"
 _F32 = PackedElementField.FLOAT32
 _U8 = PackedElementField.UINT8
 
@@ -107,6 +113,7 @@ class MotionChannelWriter:
         self.w = writer
         self.encoding = encoding
         self.topics = topics
+        self._occupancy_encoder = None
 
     def write(self, sweep: Sweep, frame: MotionFrame) -> None:
         if self.encoding is Encoding.FOXGLOVE:
@@ -169,18 +176,29 @@ class MotionChannelWriter:
                           pointcloud2(t, fid, cells.reshape(-1), height=H), t)
         occ = np.clip(np.rint(frame.dynamic_prob * 100), 0, 100).astype(np.int8)
         q, p = to_quat_xyzw(from_xyz_yaw(g.x_min_m, g.y_min_m, 0.0, 0.0))
-        self.w.write_ros2(self.topics.dynamic_grid, "nav_msgs/msg/OccupancyGrid", {
-            "header": header(t, fid),
-            "info": {"map_load_time": header(t, fid)["stamp"], "resolution": g.cell_m,
-                     "width": W, "height": H,
-                     "origin": {"position": dict(zip("xyz", map(float, p))),
-                                "orientation": dict(zip("xyzw", map(float, q)))}},
-            "data": occ.tobytes(),
-        }, t)
+        self.w.write_raw(self.w.ros2_channel(self.topics.dynamic_grid, _OCCUPANCY),
+                         self._occupancy_cdr({
+                             "header": header(t, fid),
+                             "info": {"map_load_time": header(t, fid)["stamp"],
+                                      "resolution": g.cell_m, "width": W, "height": H,
+                                      "origin": {"position": dict(zip("xyz", map(float, p))),
+                                                 "orientation": dict(zip("xyzw", map(float, q)))}},
+                         }, occ), t)
         self.w.write_ros2(self.topics.points, "sensor_msgs/msg/PointCloud2",
                           pointcloud2(t, fid, _point_records(sweep, frame)), t)
         self.w.write_ros2(self.topics.objects, "visualization_msgs/msg/MarkerArray",
                           {"markers": self._markers(frame)}, t)
+
+    def _occupancy_cdr(self, msg: dict, occ: np.ndarray) -> bytes:
+        """CDR of an OccupancyGrid. mcap_ros2 writes an int8[] one Python call per cell (~0.3 s
+        for 400 x 400), so the message is encoded with empty `data` and the cells appended: `data`
+        is the last field, and a CDR int8[] is a uint32 count (4-aligned, which the empty
+        array's count already is) followed by the raw bytes."""
+        if self._occupancy_encoder is None:
+            self._occupancy_encoder = serialize_dynamic(_OCCUPANCY, msgdef(_OCCUPANCY))[_OCCUPANCY]
+        head = self._occupancy_encoder({**msg, "data": []})
+        assert head[1] == 1 and head[-4:] == b"\0\0\0\0"  # little-endian CDR, empty count last
+        return head[:-4] + struct.pack("<I", occ.size) + occ.tobytes()
 
     def _markers(self, frame: MotionFrame) -> list[dict]:
         t, fid = frame.t_ns, frame.frame_id

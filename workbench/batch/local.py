@@ -66,11 +66,14 @@ class LocalEngine:
         self._ctx = _context()
         self._pool: ProcessPoolExecutor | None = None
         self._pool_size = 0
+        self._queue: deque[Job] = deque()  # accepted, not yet in the pool
         self._inflight: dict[Future, Job] = {}
-        self._suspects: deque[Job] = deque()
+        self._suspects: deque[Job] = deque()  # to be run alone after a pool broke
+        self._ready: list[tuple[Job, JobOutcome]] = []
 
     def _ensure_pool(self, size: int) -> ProcessPoolExecutor:
-        if self._pool is not None and self._pool_size != size and not self._inflight:
+        if self._pool is not None and self._pool_size != size:
+            assert not self._inflight
             self._pool.shutdown(wait=True)
             self._pool = None
         if self._pool is None:
@@ -92,42 +95,63 @@ class LocalEngine:
     def free_slots(self) -> int:
         if self._suspects or (self._inflight and self._pool_size != self.workers):
             return 0  # isolating crash suspects: nothing new meanwhile
-        return self.workers - len(self._inflight)
+        return self.workers - len(self._inflight) - len(self._queue)
 
     def in_flight(self) -> int:
-        return len(self._inflight) + len(self._suspects)
+        return len(self._queue) + len(self._inflight) + len(self._suspects) + len(self._ready)
 
     def submit(self, job: Job) -> None:
         assert self.free_slots() > 0
-        self._inflight[self._ensure_pool(self.workers).submit(run_job, job)] = job
+        self._queue.append(job)
+        self._pump()
+
+    def _pump(self) -> None:
+        """Moves work into the pool: a lone suspect first, else the queue."""
+        while True:
+            if self._suspects:
+                if self._inflight:
+                    return
+                source, size = self._suspects, 1
+            elif self._queue and len(self._inflight) < self.workers:
+                if self._inflight and self._pool_size != self.workers:
+                    return
+                source, size = self._queue, self.workers
+            else:
+                return
+            try:
+                fut = self._ensure_pool(size).submit(run_job, source[0])
+            except BrokenProcessPool:  # broke since the last poll: its jobs are suspects
+                self._on_broken()
+                continue
+            self._inflight[fut] = source.popleft()
+
+    def _on_broken(self) -> None:
+        crashed = list(self._inflight.values())
+        self._inflight.clear()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = None
+        if len(crashed) == 1:
+            self._ready.append((crashed[0], crash_outcome(
+                crashed[0], "the worker process died (segfault, OOM kill or exit) while "
+                            "annotating this log")))
+        else:
+            self._suspects.extend(crashed)
 
     def poll(self, timeout: float) -> list[tuple[Job, JobOutcome]]:
-        if self._suspects and not self._inflight:
-            job = self._suspects.popleft()
-            self._inflight[self._ensure_pool(1).submit(run_job, job)] = job
-        if not self._inflight:
-            return []
-        done, _ = wait(list(self._inflight), timeout=timeout, return_when=FIRST_COMPLETED)
-        results: list[tuple[Job, JobOutcome]] = []
-        broken = False
-        for fut in done:
-            job = self._inflight.pop(fut)
-            try:
-                results.append((job, fut.result()))
-            except BrokenProcessPool:
-                broken = True
-                self._inflight[fut] = job  # collected with the others below
-        if broken:
-            crashed = list(self._inflight.values())
-            self._inflight.clear()
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
-            if len(crashed) == 1:
-                results.append((crashed[0], crash_outcome(
-                    crashed[0], "the worker process died (segfault, OOM kill or exit) "
-                                "while annotating this log")))
-            else:
-                self._suspects.extend(crashed)
+        self._pump()
+        if self._inflight and not self._ready:
+            done, _ = wait(list(self._inflight), timeout=timeout, return_when=FIRST_COMPLETED)
+            broken = False
+            for fut in done:
+                try:
+                    self._ready.append((self._inflight[fut], fut.result()))
+                    del self._inflight[fut]
+                except BrokenProcessPool:
+                    broken = True  # this one stays in flight: blamed with the others
+            if broken:
+                self._on_broken()
+        results, self._ready = self._ready, []
+        self._pump()
         return results
 
     def close(self) -> None:

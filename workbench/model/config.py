@@ -37,7 +37,8 @@ class ModelConfig:
       `z_min_m`, `z_max_m` and `z_cell_m` must match (the VFE stacks exactly `grid.Z` layers).
     - `point_features`: the input columns, in order; the first three are x, y, z (metres, sensor
       frame). `intensity` (if present) is divided by `intensity_scale` and clipped to [0, 1]:
-      255 suits 8-bit ROS / Argoverse intensities; use 1.0 for KITTI reflectance (already in [0, 1]).
+      1.0 (default) for intensities already in [0, 1] (our simulator, KITTI reflectance); 255 for
+      8-bit ROS / Argoverse intensities. The clip keeps an unexpected range from blowing up.
     - `vfe_channels`: all but the last entry are VFE layers (pointwise linear to half the width,
       concatenated with the voxel max); the last is the pointwise linear before the final max-pool.
     - `bev_channels`: width after the 1x1 squash of the (C*Z) column stack and the two 3x3 convs.
@@ -51,7 +52,7 @@ class ModelConfig:
     variant: Variant = Variant.RNN
     grid: GridConfig = field(default_factory=GridConfig)
     point_features: tuple[str, ...] = ("x", "y", "z", "intensity")
-    intensity_scale: float = 255.0
+    intensity_scale: float = 1.0
     vfe_channels: tuple[int, ...] = (16, 16)
     bev_channels: int = 16
     hidden_channels: int = 16

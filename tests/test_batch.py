@@ -1,0 +1,309 @@
+"""`workbench batch`: local engine, ledger, retries, crashes, driver kill/resume, rebuild, S3, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from readers.mcap_io import McapSource
+from tests._readers import write_drive
+from tests.model_helpers import small_model
+from workbench.annotate import AnnotateConfig
+from workbench.batch import (BatchConfig, EngineKind, batch_status, rebuild_ledger, run_batch)
+from workbench.batch.jobs import job_key
+from workbench.batch.sources import sha256_of
+from workbench.batch.worker import CRASH_ENV, TRANSIENT_ENV
+from workbench.model import save_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("ckpt") / "small.safetensors"
+    save_checkpoint(path, small_model())
+    return str(path)
+
+
+def make_logs(folder: Path, n: int, *, corrupt: bool = False, sweeps: int = 3) -> list[Path]:
+    """`n` small drives (the last one in a subfolder) and optionally a corrupt `bad.mcap`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(n):
+        p = folder / ("sub" if i == n - 1 else "") / f"drive{i}.mcap"
+        p.parent.mkdir(exist_ok=True)
+        write_drive(p, n_sweeps=sweeps, speed=4.0 + i)
+        paths.append(p)
+    if corrupt:
+        (folder / "bad.mcap").write_bytes(b"this is not an MCAP log" * 10)
+    return paths
+
+
+def by_name(report) -> dict[str, dict]:
+    return {Path(j["input"]).name: j for j in report.jobs}
+
+
+def quiet(fn, *a, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the drives have no per-point time: untwist warns
+        return fn(*a, **kw)
+
+
+@pytest.fixture(scope="module")
+def first_batch(tmp_path_factory, ckpt):
+    """One local batch (2 workers) over 3 good logs and a corrupt one; later runs are read-only."""
+    root = tmp_path_factory.mktemp("batch")
+    make_logs(root / "logs", 3, corrupt=True)
+    cfg = BatchConfig(out=str(root / "out"), workers=2, weights=ckpt)
+    return root, cfg, quiet(run_batch, [str(root / "logs")], cfg)
+
+
+def test_corrupt_log_is_quarantined_and_the_rest_done(first_batch):
+    """A corrupt log is quarantined without retry; every good one gets an output and a sidecar."""
+    root, cfg, report = first_batch
+    jobs = by_name(report)
+    assert jobs["bad.mcap"]["status"] == "quarantined"
+    assert jobs["bad.mcap"]["error_class"] == "NotMcapError"
+    assert jobs["bad.mcap"]["attempts"] == 1
+    for name in ("drive0.mcap", "drive1.mcap", "drive2.mcap"):
+        j = jobs[name]
+        assert j["status"] == "done" and j["sweeps"] == 3
+        out = Path(j["output"])
+        assert out.name == f"{name[:-5]}.{j['key']}.motion.mcap"
+        assert sha256_of(str(out)) == j["output_sha256"]
+        side = json.loads(Path(str(out) + ".done.json").read_text())
+        assert side["output_sha256"] == j["output_sha256"]
+        topics = {c.topic for c in McapSource(out).channels.values()}
+        assert "/motion/velocity_grid" in topics and "/lidar" in topics
+    assert json.loads(Path(report.report_path).read_text())["counts"] == {"done": 3,
+                                                                         "quarantined": 1}
+
+
+def test_rerun_does_no_work(first_batch):
+    """Running the same batch again starts no attempt and leaves every output untouched."""
+    root, cfg, report = first_batch
+    stamps = {p: p.stat().st_mtime_ns for p in Path(cfg.out).glob("*.motion.mcap")}
+    again = quiet(run_batch, [str(root / "logs")], cfg)
+    assert again.ran == 0
+    assert again.actions == {"skip-done": 3, "skip-failed": 1}
+    assert {p: p.stat().st_mtime_ns for p in Path(cfg.out).glob("*.motion.mcap")} == stamps
+
+
+def test_status_table(first_batch):
+    """`workbench batch status DIR` prints the counts per status and the quarantined log."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    root, cfg, _ = first_batch
+    res = CliRunner().invoke(app, ["batch", "status", cfg.out], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    assert "│ done        │    3 │" in res.output
+    assert "│ quarantined │    1 │" in res.output
+    assert "NotMcapError" in res.output
+    assert batch_status(cfg.out).counts["done"] == 3
+
+
+def test_dry_run_lists_without_writing(tmp_path, ckpt):
+    """A dry run lists each log with its key and action and creates no output or ledger."""
+    make_logs(tmp_path / "logs", 2)
+    out = tmp_path / "out"
+    report = quiet(run_batch, [str(tmp_path / "logs" / "**" / "*.mcap")],
+                   BatchConfig(out=str(out), weights=ckpt, dry_run=True))
+    assert [j["action"] for j in report.jobs] == ["run", "run"]
+    assert all(len(j["key"]) == 12 for j in report.jobs)
+    assert not list(out.glob("*.mcap")) and not (out / ".batch" / "ledger.sqlite").exists()
+
+
+def test_transient_errors_retry_with_backoff_then_retry_failed(tmp_path, ckpt, monkeypatch):
+    """A transient error is retried up to max_attempts, then failed; --retry-failed redoes it."""
+    make_logs(tmp_path / "logs", 2)
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt, max_attempts=3,
+                      backoff_s=0.05)
+    monkeypatch.setenv(TRANSIENT_ENV, "drive0.mcap")
+    first = by_name(quiet(run_batch, [str(tmp_path / "logs")], cfg))
+    assert first["drive0.mcap"]["status"] == "failed"
+    assert first["drive0.mcap"]["attempts"] == 3
+    assert first["drive0.mcap"]["error_class"] == "TransientError"
+    assert first["drive1.mcap"]["status"] == "done"
+    monkeypatch.delenv(TRANSIENT_ENV)
+    skipped = quiet(run_batch, [str(tmp_path / "logs")], cfg)
+    assert skipped.ran == 0 and by_name(skipped)["drive0.mcap"]["status"] == "failed"
+    retried = quiet(run_batch, [str(tmp_path / "logs")], replace(cfg, retry_failed=True))
+    assert retried.ran == 1
+    assert by_name(retried)["drive0.mcap"]["status"] == "done"
+
+
+def test_worker_crash_is_retried_then_quarantined(tmp_path, ckpt, monkeypatch):
+    """A log that kills its worker process is retried max_crashes times, then quarantined,
+    and the logs that shared the pool with it are done."""
+    make_logs(tmp_path / "logs", 3)
+    monkeypatch.setenv(CRASH_ENV, "drive1.mcap")
+    report = quiet(run_batch, [str(tmp_path / "logs")],
+                   BatchConfig(out=str(tmp_path / "out"), workers=2, weights=ckpt, max_crashes=2))
+    jobs = by_name(report)
+    assert jobs["drive1.mcap"]["status"] == "quarantined"
+    assert jobs["drive1.mcap"]["error_class"] == "WorkerCrash"
+    assert jobs["drive1.mcap"]["crashes"] == 2
+    assert jobs["drive0.mcap"]["status"] == jobs["drive2.mcap"]["status"] == "done"
+    assert jobs["drive0.mcap"]["crashes"] == jobs["drive2.mcap"]["crashes"] == 0
+
+
+def test_driver_killed_mid_batch_resumes_without_redoing(tmp_path, ckpt):
+    """`kill -9` of the driver after its first log: the re-run redoes no finished log, leaves
+    no partial output, and finishes the rest."""
+    make_logs(tmp_path / "logs", 4, sweeps=6)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-c", "from workbench.cli import main; main()", "batch",
+           str(tmp_path / "logs"), "--out", str(out), "--workers", "1", "--weights", ckpt,
+           "--quiet"]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("*.done.json")):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline, "no log finished in time"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = {p: p.stat().st_mtime_ns for p in out.glob("*.motion.mcap")
+                if Path(str(p) + ".done.json").exists()}
+    assert 1 <= len(finished) < 4
+    report = quiet(run_batch, [str(tmp_path / "logs")],
+                   BatchConfig(out=str(out), workers=1, weights=ckpt))
+    assert report.counts == {"done": 4}
+    assert report.ran == 4 - report.actions.get("skip-done", 0) - report.actions.get("adopt-done", 0)
+    assert report.ran <= 4 - len(finished)
+    assert {p: p.stat().st_mtime_ns for p in finished} == finished  # not redone
+    for j in report.jobs:
+        assert sha256_of(j["output"]) == j["output_sha256"]
+    assert not list((out / ".batch" / "staging").glob("*")) and not list(out.glob(".*.tmp"))
+
+
+def test_lost_ledger_is_rebuilt_from_sidecars(tmp_path, ckpt):
+    """With the ledger deleted, `rebuild_ledger` restores every done log from its sidecar and a
+    re-run does no work."""
+    make_logs(tmp_path / "logs", 2)
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt)
+    quiet(run_batch, [str(tmp_path / "logs")], cfg)
+    for f in (tmp_path / "out" / ".batch").glob("ledger.sqlite*"):
+        f.unlink()
+    assert rebuild_ledger(cfg.out) == 2
+    assert batch_status(cfg.out).counts["done"] == 2
+    again = quiet(run_batch, [str(tmp_path / "logs")], cfg)
+    assert again.ran == 0 and again.actions == {"skip-done": 2}
+
+
+def test_changed_output_is_redone(tmp_path, ckpt):
+    """An output whose bytes no longer match its recorded digest is not taken as done."""
+    make_logs(tmp_path / "logs", 1)
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt)
+    first = quiet(run_batch, [str(tmp_path / "logs")], cfg)
+    out = Path(first.jobs[0]["output"])
+    out.write_bytes(out.read_bytes()[:-100])  # truncated behind the batch's back
+    again = quiet(run_batch, [str(tmp_path / "logs")], cfg)
+    assert again.ran == 1 and again.counts == {"done": 1}
+    assert sha256_of(str(out)) == first.jobs[0]["output_sha256"]
+
+
+def test_job_key_follows_model_config_and_input():
+    """The key changes with the input, checkpoint, config or version, not with the device."""
+    base = job_key("a" * 64, "b" * 64, AnnotateConfig(), "0.1.0")
+    assert job_key("a" * 64, "b" * 64, AnnotateConfig(device="cuda"), "0.1.0") == base
+    assert job_key("c" * 64, "b" * 64, AnnotateConfig(), "0.1.0") != base
+    assert job_key("a" * 64, "c" * 64, AnnotateConfig(), "0.1.0") != base
+    assert job_key("a" * 64, "b" * 64, AnnotateConfig(untwist=False), "0.1.0") != base
+    assert job_key("a" * 64, "b" * 64, AnnotateConfig(), "0.2.0") != base
+
+
+def test_second_driver_on_the_same_folder_is_refused(tmp_path, ckpt):
+    """Only one driver writes a ledger: a second one gets BatchLockedError."""
+    from workbench.batch.ledger import Ledger
+    from workbench.errors import BatchLockedError
+
+    with Ledger(tmp_path / "out" / ".batch"):
+        with pytest.raises(BatchLockedError, match="another batch driver"):
+            run_batch([str(make_logs(tmp_path / "logs", 1)[0])],
+                      BatchConfig(out=str(tmp_path / "out"), weights=ckpt))
+
+
+# -- S3 (moto server on 127.0.0.1) ---------------------------------------------------------------
+
+@pytest.fixture
+def s3_server(monkeypatch):
+    pytest.importorskip("s3fs", reason="S3 needs the fleet extra (s3fs)")
+    server_mod = pytest.importorskip("moto.server", reason="the S3 test needs moto[server]")
+    server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=0)
+    server.start()
+    host, port = server.get_host_and_port()
+    for k, v in {"AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "test",
+                 "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        monkeypatch.setenv(k, v)
+    import fsspec
+
+    fsspec.filesystem("s3").clear_instance_cache()
+    fs = fsspec.filesystem("s3", skip_instance_cache=True)
+    fs.mkdir("s3://fleet")
+    yield fs
+    fsspec.filesystem("s3").clear_instance_cache()
+    server.stop()
+
+
+def test_s3_inputs_and_outputs(tmp_path, ckpt, s3_server):
+    """Logs under an s3:// prefix are annotated into an s3:// folder; a re-run does no work."""
+    fs = s3_server
+    for p in make_logs(tmp_path / "logs", 2, corrupt=True):
+        fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
+    fs.put_file(str(tmp_path / "logs" / "bad.mcap"), "s3://fleet/raw/bad.mcap")
+    cfg = BatchConfig(out="s3://fleet/annotated", workers=1, weights=ckpt,
+                      state_dir=str(tmp_path / "state"))
+    report = quiet(run_batch, ["s3://fleet/raw"], cfg)
+    jobs = by_name(report)
+    assert jobs["bad.mcap"]["status"] == "quarantined"
+    assert jobs["drive0.mcap"]["status"] == jobs["drive1.mcap"]["status"] == "done"
+    fs.invalidate_cache()
+    local = tmp_path / "back.mcap"
+    fs.get_file(jobs["drive0.mcap"]["output"], str(local))
+    assert sha256_of(str(local)) == jobs["drive0.mcap"]["output_sha256"]
+    assert fs.exists(jobs["drive0.mcap"]["output"] + ".done.json")
+    assert quiet(run_batch, ["s3://fleet/raw"], cfg).ran == 0
+
+
+# -- Ray (optional extra) --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray", reason="the Ray engine needs the fleet extra (ray)")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_ray_engine_quarantines_and_finishes(tmp_path, ckpt, ray_local, monkeypatch):
+    """The Ray engine runs the same jobs: corrupt log quarantined, a crashing actor's log
+    quarantined after Ray's bounded retries, the rest done; a re-run does no work."""
+    make_logs(tmp_path / "logs", 3, corrupt=True)
+    monkeypatch.setenv(CRASH_ENV, "drive2.mcap")
+    cfg = BatchConfig(out=str(tmp_path / "out"), engine=EngineKind.RAY, workers=2, weights=ckpt,
+                      max_crashes=2)
+    jobs = by_name(quiet(run_batch, [str(tmp_path / "logs")], cfg))
+    assert jobs["bad.mcap"]["status"] == "quarantined"
+    assert jobs["bad.mcap"]["error_class"] == "NotMcapError"
+    assert jobs["drive2.mcap"]["status"] == "quarantined"
+    assert jobs["drive2.mcap"]["error_class"] == "WorkerCrash"
+    assert jobs["drive0.mcap"]["status"] == jobs["drive1.mcap"]["status"] == "done"
+    monkeypatch.delenv(CRASH_ENV)
+    assert quiet(run_batch, [str(tmp_path / "logs")], cfg).ran == 0
