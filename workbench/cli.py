@@ -151,10 +151,10 @@ def train_cmd(
     checkpoint_every: int = typer.Option(1000, "--checkpoint-every", help="Steps between checkpoints."),
     seed: int = typer.Option(0, "--seed", help="Seed of sampling and initialisation."),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="Log cache (default OUT/cache)."),
-    intensity_scale: float = typer.Option(
-        255.0, "--intensity-scale",
-        help="Raw intensity divided by this is the model input (1 for [0, 1] reflectance, as the "
-             "simulator writes; 255 for 8-bit). A resumed run must keep its value."),
+    intensity_scale: Optional[float] = typer.Option(
+        None, "--intensity-scale",
+        help="Raw intensity divided by this is the model input (default: ModelConfig's; 1 suits "
+             "[0, 1] reflectance as the simulator writes, 255 8-bit). A resumed run keeps its value."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -169,7 +169,8 @@ def train_cmd(
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir),
     )
-    model_config = ModelConfig(intensity_scale=intensity_scale)
+    model_config = (ModelConfig() if intensity_scale is None
+                    else ModelConfig(intensity_scale=intensity_scale))
     r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet)
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")

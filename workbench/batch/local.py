@@ -80,7 +80,8 @@ class LocalEngine:
             weights, device, faults = self._init
             threads = max(1, cpu_count() // size)
             self._pool = ProcessPoolExecutor(size, mp_context=self._ctx, initializer=init_worker,
-                                             initargs=(weights, device, threads, faults))
+                                             initargs=(weights, device, threads, faults,
+                                                       True, dict(os.environ)))
             self._pool_size = size
             try:  # a pool that cannot start is not any log's fault: stop the batch
                 self._pool.submit(_ping).result()

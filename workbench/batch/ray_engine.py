@@ -71,8 +71,10 @@ class RayEngine:
         gpus = int(resources.get("GPU", 0))
         self.workers = workers or (gpus if gpus else max(1, int(resources.get("CPU", 1)) // cpus_per_actor))
         self._max_task_retries = max_task_retries
+        # SPREAD: one actor per node first, so one lost node costs as few actors as it can
         opts = dict(max_restarts=max_restarts, max_task_retries=max_task_retries,
-                    num_cpus=cpus_per_actor, num_gpus=1 if gpus else 0)
+                    num_cpus=cpus_per_actor, num_gpus=1 if gpus else 0,
+                    scheduling_strategy="SPREAD")
         self._actor_cls = ray.remote(_Annotator).options(**opts)
         self._args = (Path(weights).name, ray.put(Path(weights).read_bytes()),
                       "cuda" if gpus else device, cpus_per_actor, faults or {})

@@ -59,7 +59,12 @@ def _die_with_parent() -> None:
 
 
 def init_worker(weights: str, device: str, threads: int, faults: dict[str, str],
-                die_with_parent: bool = True) -> None:
+                die_with_parent: bool = True, environ: dict[str, str] | None = None) -> None:
+    """`environ`: the driver's environment now (a forkserver child would otherwise see the
+    environment of when the server started: S3 endpoint and credentials, for one)."""
+    if environ is not None:
+        os.environ.clear()
+        os.environ.update(environ)
     import torch
 
     from workbench.model import checkpoint_sha256, load_checkpoint
