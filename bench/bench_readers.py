@@ -1,20 +1,26 @@
 """Sweep reading throughput vs plain mcap iteration, side by side, per chunk compression.
 
-    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 3]
+    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 5] [--breakdown]
 
 For each of none / lz4 / zstd, writes a log of `--sweeps` PointCloud2 sweeps (32-byte points:
 x, y, z, intensity float32, t uint32 ns, ring uint16) with /tf at 20 Hz and a /tf_static mount,
-then times (best of `--repeat`, interleaved):
-  baseline: `mcap.reader.make_reader(f).iter_messages()` over the whole file;
-  readers:  `open_log(path).sweeps()` (decode + pose lookup, untwist off).
-Prints sweeps/s (wall clock) for both and the ratio readers/baseline (target >= 0.8), and the
-same ratio in CPU time (all threads): the readers read ahead in a thread, so on an idle machine
-the wall ratio is the better one, while on a loaded machine the CPU ratio is the steadier figure.
+then times, interleaved `--repeat` times:
+  baseline: `mcap.reader.make_reader(f).iter_messages()` over the whole file (stock: no CRCs);
+  readers:  `open_log(path).sweeps()` (read + CRC checks + decode + pose lookup, untwist off);
+  crc:      the stock reader with `validate_crcs=True`, for information only.
+Prints sweeps/s (median wall clock) for both and the median of the per-repeat ratios
+readers/baseline (target >= 0.8), the same in CPU time (all threads), and readers against the
+stock reader with CRCs. The readers read ahead in a thread: on an idle machine that thread runs
+on the second core and the wall ratio is the figure; on a loaded one (the load average is
+printed) both threads share what the scheduler gives this process, and the wall ratio falls
+towards the CPU ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import sys
 import tempfile
 import time
@@ -65,11 +71,11 @@ def write_log(path: Path, n_sweeps: int, n_points: int, compression: Compression
                 w.write_ros2("/lidar", PC2, pointcloud2(t, "lidar", cloud), t)
 
 
-def time_baseline(path: Path) -> tuple[float, float]:
+def time_baseline(path: Path, validate_crcs: bool = False) -> tuple[float, float]:
     """(wall s, CPU s of this process)."""
     t, c = time.perf_counter(), time.process_time()
     with open(path, "rb") as f:
-        for _ in make_reader(f).iter_messages():
+        for _ in make_reader(f, validate_crcs=validate_crcs).iter_messages():
             pass
     return time.perf_counter() - t, time.process_time() - c
 
@@ -81,27 +87,25 @@ def time_readers(path: Path) -> tuple[float, float, int]:
 
 
 def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
-    """CPU ms per sweep of each stage, to see where the time goes."""
+    """Median CPU ms per sweep of each stage, to see where the time goes."""
     def cpu_ms(fn) -> float:
-        best = float("inf")
+        times = []
         for _ in range(repeat):
             c = time.process_time()
             fn()
-            best = min(best, time.process_time() - c)
-        return best / n_sweeps * 1e3
+            times.append(time.process_time() - c)
+        return statistics.median(times) / n_sweeps * 1e3
 
-    def stock(validate: bool):
-        def run():
-            with open(path, "rb") as f:
-                for _ in make_reader(f, validate_crcs=validate).iter_messages():
-                    pass
-        return run
+    def decode_all():
+        for _, channel, message in McapSource(path).iter_messages(["/lidar"]):
+            decode_pointcloud2(message.data)  # dropped at once, as a consumer of sweeps does
 
-    payloads = [m.data for _, _, m in McapSource(path).iter_messages(["/lidar"])]
     parts = {
-        "mcap": stock(False), "mcap+crc": stock(True),
+        "mcap": lambda: time_baseline(path), "mcap+crc": lambda: time_baseline(path, True),
         "McapSource": lambda: sum(1 for _ in McapSource(path).iter_messages()),
-        "decode": lambda: [decode_pointcloud2(d) for d in payloads],
+        "McapSource+decode": decode_all,
+        "sweeps(no pose)": lambda: sum(1 for _ in open_log(path, pose_source="none").sweeps()),
+        "sweeps": lambda: sum(1 for _ in open_log(path).sweeps()),
     }
     return "  ".join(f"{k} {cpu_ms(fn):.2f}" for k, fn in parts.items())
 
@@ -110,29 +114,37 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sweeps", type=int, default=50)
     ap.add_argument("--points", type=int, default=120_000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--breakdown", action="store_true",
-                    help="also print CPU ms/sweep of mcap, mcap with CRCs, McapSource, decode")
+                    help="also print CPU ms/sweep of mcap, mcap with CRCs, McapSource, decode, "
+                         "sweeps without and with poses")
     args = ap.parse_args()
-    print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), best of {args.repeat}")
+    print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), median of {args.repeat}; "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "
-          f"{'ratio':>6} {'cpu ratio':>10}")
+          f"{'ratio':>6} {'cpu ratio':>10} {'vs mcap+crc':>12}")
     with tempfile.TemporaryDirectory() as d:
         for comp in (Compression.NONE, Compression.LZ4, Compression.ZSTD):
             path = Path(d) / f"bench_{comp.name.lower()}.mcap"
             write_log(path, args.sweeps, args.points, comp)
-            base, ours, n = [], [], 0
+            base, ours, crc, n = [], [], [], 0
             for _ in range(args.repeat):
                 base.append(time_baseline(path))
                 *dt, n = time_readers(path)
                 ours.append(dt)
+                crc.append(time_baseline(path, validate_crcs=True))
             assert n == args.sweeps, (n, args.sweeps)
-            b, o = args.sweeps / min(w for w, _ in base), args.sweeps / min(w for w, _ in ours)
-            cpu = min(c for _, c in base) / min(c for _, c in ours)
+            med = statistics.median
+            wall = med(b[0] / o[0] for b, o in zip(base, ours))
+            cpu = med(b[1] / o[1] for b, o in zip(base, ours))
+            vs_crc = med(c[0] / o[0] for c, o in zip(crc, ours))
+            b = args.sweeps / med(w for w, _ in base)
+            o = args.sweeps / med(w for w, _ in ours)
             print(f"{comp.name.lower():>11} {path.stat().st_size / 1e6:7.1f} {b:14.1f} {o:17.1f} "
-                  f"{o / b:6.2f} {cpu:10.2f}")
+                  f"{wall:6.2f} {cpu:10.2f} {vs_crc:12.2f}")
             if args.breakdown:
                 print(f"{'':>11} CPU ms/sweep: {breakdown(path, args.sweeps, args.repeat)}")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

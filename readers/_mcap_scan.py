@@ -19,12 +19,16 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
+try:  # ISA-L's CRC-32 (same polynomial as zlib's) runs at ~13 GB/s here, zlib's at ~2-5 GB/s
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib keeps a bare install working
+    from zlib import crc32
 from mcap.records import (
     Attachment, AttachmentIndex, Channel, ChunkIndex, DataEnd, Footer, Header, McapRecord,
     Message, MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset,
 )
 
-__all__: list[str] = []  # private to readers.mcap_io
+__all__: list[str] = []  # private to readers.mcap_io (`crc32` is zlib.crc32's signature)
 
 MAGIC = b"\x89MCAP0\r\n"
 RECORD_HEADER = struct.Struct("<BQ")  # opcode, body length

@@ -2,7 +2,8 @@
 
 Reading a log is file I/O, decompression and CRC checks (C code that releases the GIL); turning
 a cloud into points is numpy copies (which release it too). Running the first in a thread while
-the caller does the second overlaps them. The queue is bounded (`depth` items), so memory stays
+the caller does the second overlaps them. `fn` moves more per-item work into the thread (the
+log reader decodes its pose messages there, to balance the two threads). The queue is bounded (`depth` items), so memory stays
 flat; closing the generator stops the thread.
 """
 
@@ -10,11 +11,12 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Iterator, TypeVar
+from typing import Callable, Iterator, TypeVar
 
 __all__ = ["prefetch"]
 
 T = TypeVar("T")
+U = TypeVar("U")
 _END = object()
 
 
@@ -23,9 +25,11 @@ class _Raised:
         self.exc = exc
 
 
-def prefetch(it: Iterator[T], depth: int = 4) -> Iterator[T]:
-    """Yield the items of `it`, produced `depth` ahead in a daemon thread; its exceptions are
-    re-raised here, in order."""
+def prefetch(it: Iterator[T], depth: int = 4, fn: Callable[[T], U] | None = None
+             ) -> Iterator[T] | Iterator[U]:
+    """Yield the items of `it` (or `fn(item)` for each, computed in the thread), produced
+    `depth` ahead in a daemon thread; exceptions (of `it` or `fn`) are re-raised here, in order.
+    """
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
@@ -41,7 +45,7 @@ def prefetch(it: Iterator[T], depth: int = 4) -> Iterator[T]:
     def run() -> None:
         try:
             for item in it:
-                if not put(item):
+                if not put(item if fn is None else fn(item)):
                     return
             put(_END)
         except BaseException as e:  # handed to the consumer, which raises it

@@ -91,8 +91,9 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
                            ) -> tuple[np.ndarray, tuple[str, ...], int]:
     """Structured view (any shape, e.g. (H, W)) -> ((N, C) float32, fields, dropped).
 
-    One pass per column straight from the (strided, possibly byte-swapped) view into the output,
-    so the payload is read once and never copied whole. The result is a transposed view of a
+    Column by column straight from the (strided, possibly byte-swapped) view into the output, in
+    cache-sized blocks of points, so the payload is read from memory once and never copied
+    whole. The result is a transposed view of a
     (C, N) array: each column is contiguous (Fortran order); use `np.ascontiguousarray` where
     row-major matters.
     """
@@ -131,31 +132,47 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
 
     if len(set(out_names)) != len(out_names):
         raise DecodeError(f"{what}: fields {list(names)} map to duplicate columns {out_names}")
-    # Column-major: each column is one contiguous write (about 1.5x faster than strided
-    # writes into a row-major array); `points` is the (N, C) transpose view of it.
+    times = {}
+    if time is not None:
+        times[time] = _time_scale(view[time], stamp_ns)
+    # Column-major: each column is one contiguous write (about 1.5x faster than strided writes
+    # into a row-major array); `points` is the (N, C) transpose view of it. The copies go in
+    # blocks of about _BLOCK_BYTES of the payload, so that every column of a block reads it from
+    # cache: column by column over the whole cloud reads the payload from memory C times.
     n_points = int(np.prod(view.shape))
+    rows = view if view.ndim == 2 else view.reshape(1 if view.ndim < 2 else view.shape[0], -1)
+    H, W = rows.shape
     cols = np.empty((len(out_names), n_points), np.float32)  # (C, N)
-    grid = cols.reshape((len(out_names),) + view.shape)  # (C, *view.shape), a view of `cols`
-    c = 0
+    grid = cols.reshape(len(out_names), H, W)  # (C, H, W), a view of `cols`
+    plan, c = [], 0  # (destination, source, time kind, scale): (H, W) views, or (width, H, W)
     for n, width in columns:
-        src = view[n]  # strided view, no copy (also for organised clouds with padded rows)
-        if n == time:
-            kind, scale = _time_scale(src, stamp_ns)
-            if kind == "abs_s":  # subtract in float64 first: float32 seconds since 1970 is ~100 s
-                sec, nsec = divmod(stamp_ns, 1_000_000_000)
-                grid[c] = (src - float(sec)) * 1e9 - float(nsec)
-            elif kind == "abs_ns":
-                grid[c] = src - float(stamp_ns)
-            elif kind == "rel_s":
-                grid[c] = src
-                grid[c] *= np.float32(scale)
-            else:
-                grid[c] = src
-        elif width == 1:
-            grid[c] = src
+        src = rows[n]  # strided view, no copy (also for organised clouds with padded rows)
+        if width > 1:
+            plan.append((grid[c:c + width], np.moveaxis(src, -1, 0), "multi", 1.0))
         else:
-            grid[c:c + width] = np.moveaxis(src, -1, 0)  # (..., width) -> (width, ...)
+            plan.append((grid[c], src) + times.get(n, ("", 1.0)))
         c += width
+    if H == 1:  # one row (an unorganised cloud): blocks along it
+        step = max(1, _BLOCK_BYTES // max(1, rows.dtype.itemsize))
+        blocks = [np.s_[:, a:a + step] for a in range(0, W, step)]
+    else:
+        step = max(1, _BLOCK_BYTES // max(1, rows.dtype.itemsize * W))
+        blocks = [np.s_[a:a + step, :] for a in range(0, H, step)]
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    for part in blocks:
+        for dst, src, kind, scale in plan:
+            if kind == "":
+                dst[part] = src[part]
+            elif kind == "multi":
+                dst[(slice(None),) + part] = src[(slice(None),) + part]
+            elif kind == "abs_s":  # subtract in float64 first: float32 s since 1970 is ~100 s
+                dst[part] = (src[part] - float(sec)) * scale - float(nsec)
+            elif kind == "abs_ns":
+                dst[part] = src[part] - float(stamp_ns)
+            else:
+                dst[part] = src[part]
+                if kind == "rel_s":
+                    dst[part] *= np.float32(scale)
 
     x, y, z = cols[0], cols[1], cols[2]
     with np.errstate(over="ignore", invalid="ignore"):
@@ -168,3 +185,6 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
     if dropped:
         out = cols[:, valid].T
     return out, tuple(out_names), dropped
+
+
+_BLOCK_BYTES = 512 << 10  # of payload per block of column copies: well inside L2

@@ -48,6 +48,7 @@ from workbench.errors import DecodeError, PoseError, WorkbenchError
 __all__ = ["Log", "MissingPose", "SkipReport", "open_log"]
 
 _POSE_MARGIN_NS = 2_000_000_000  # poses read around a time range, for its first/last sweeps
+_DECODE_IN_THREAD = os.environ.get("DIT") == "1"
 _MAX_PENDING = 32  # clouds queued at most while their poses settle
 
 
@@ -183,16 +184,27 @@ class Log:
                 sorted(pose_topics | {self.lidar_topic}),
                 start_ns=None if start is None else start - _POSE_MARGIN_NS,
                 end_ns=None if end is None else end + _POSE_MARGIN_NS)
-        for record in prefetch(records):
+        def prepare(record):
+            # In the reading thread: pose messages are pure-Python decoding, cheap next to a
+            # cloud's, and doing them there leaves this thread the clouds (numpy, GIL released).
+            if record[1].topic in pose_topics:
+                return record, reader.samples(*record)
+            if _DECODE_IN_THREAD and record[1].topic == self.lidar_topic:
+                now = record[2].log_time
+                if (start is None or now >= start) and (end is None or now < end):
+                    return record, self._decode(record)
+            return record, None
+
+        for record, samples in prefetch(records, fn=prepare):
             schema, channel, message = record
             now = message.log_time
             if channel.topic == self.lidar_topic:
                 if (start is None or now >= start) and (end is None or now < end):
-                    pending.append(self._decode(record))
+                    pending.append(samples if samples is not None else self._decode(record))
                 elif everything:
                     yield record
             elif channel.topic in pose_topics:
-                reader.add(graph, schema, channel, message)
+                reader.add_samples(graph, channel, samples)
                 self._seen_static.add(channel.topic)
                 if everything:
                     yield record

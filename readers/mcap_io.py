@@ -4,7 +4,9 @@
 `health` reports what could not be read. Two paths, chosen per file:
 
 - indexed (healthy files): footer, summary (CRC-checked) and every chunk header look right, so
-  the stock `mcap` seeking reader runs with `validate_crcs=True`, streaming chunk by chunk.
+  chunks are read through the chunk indexes, each CRC-checked (`readers/_mcap_indexed.py`: the
+  stock seeking reader's order and filters, with a faster CRC and fewer copies), streaming chunk
+  by chunk.
 - scan (recovery): no usable summary, a cut-off file, or damage met while iterating. Records
   are walked from the start (`readers/_mcap_recover.py`): chunks failing their CRC or their
   decompression are skipped and reported, a cut-off last chunk gives its complete messages,
@@ -16,7 +18,6 @@ Time ranges are half-open, `[start_ns, end_ns)`, as in mcap's `starting_at`/`end
 
 from __future__ import annotations
 
-import inspect
 import os
 import struct
 import zlib
@@ -27,9 +28,9 @@ from typing import Iterable, Iterator
 import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader, make_reader
 from mcap.records import Attachment, Channel, ChunkIndex, Message, Metadata, Schema, Statistics
 
+from readers._mcap_indexed import iter_indexed
 from readers._mcap_recover import ScanResult, Walker, load_chunk, merge_messages, scan
 from readers._mcap_scan import (
     FOOTER_SIZE, MAGIC, MAX_UNCOMPRESSED, PARSE_ERRORS, RECORD_HEADER, iter_inner,
@@ -40,11 +41,11 @@ from workbench.errors import CorruptLogError, DeterministicError, NotMcapError
 
 __all__ = ["ChunkInfo", "LogHealth", "McapSource", "RawRecord"]
 
-# What the stock reader raises on damage it meets mid-file; anything else is a bug or real I/O.
+# What the indexed path raises on damage it meets mid-file (`ChunkError`, a McapError, for what
+# it checks; the others for what it does not foresee); anything else is a bug or real I/O.
 _STOCK_ERRORS = (McapError, ValueError, struct.error, KeyError, IndexError, EOFError,
                  MemoryError, OverflowError, RuntimeError, zstandard.ZstdError)
-# mcap >= 1.3 names the half-open bounds starting_at/ending_before (start_time/end_time warn).
-_NEW_BOUNDS = "starting_at" in inspect.signature(SeekingReader.iter_messages).parameters
+_BUFFER = 1 << 16  # the indexed path reads record headers one by one: serve them from memory
 
 
 @dataclass(frozen=True)
@@ -230,14 +231,12 @@ class McapSource:
     def _iter_indexed(self, topics, start_ns, end_ns):
         # Both paths yield in the same total order (log time, chunk offset, place in chunk), so
         # after a failure the scan path resumes exactly after the last (log_time, n-th at that
-        # time) pair the stock reader yielded: the failing chunk had not been opened before.
+        # time) pair the indexed path yielded: the failing chunk had not been opened before.
         last_t, n_at_t = None, 0
         try:
-            with open(self.path, "rb") as f:
-                reader = make_reader(f, validate_crcs=True)
-                bounds = dict(starting_at=start_ns, ending_before=end_ns) if _NEW_BOUNDS \
-                    else dict(start_time=start_ns, end_time=end_ns)
-                for item in reader.iter_messages(topics=topics, log_time_order=True, **bounds):
+            with open(self.path, "rb", buffering=_BUFFER) as f:
+                for item in iter_indexed(f, self._chunk_indexes, self.schemas, self.channels,
+                                         topics, start_ns, end_ns):
                     t = item[2].log_time
                     if t == last_t:
                         n_at_t += 1

@@ -3,7 +3,8 @@
 The CDR payload is parsed here, not by `mcap_ros2`: its generic decoder copies `data` into a new
 bytes object, while this parser only reads the fixed header (a few dozen bytes) and lays a numpy
 structured view over `data` where it lies in the message buffer. The points are then read once,
-column by column, into the (N, C) float32 output (`readers.cloud.points_from_structured`).
+block by block and column by column, into the (N, C) float32 output
+(`readers.cloud.points_from_structured`).
 
 CDR layout (XCDR1, plain CDR; alignment counted from the end of the 4-byte encapsulation header):
   encapsulation (2 bytes kind: 0x0000 big-endian, 0x0001 little-endian; 2 bytes options)

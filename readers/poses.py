@@ -187,6 +187,11 @@ class PoseMessageReader:
 
     def add(self, graph: FrameGraph, schema, channel, message) -> int:
         """Add one message's transforms to `graph`; returns how many were added."""
+        return self.add_samples(graph, channel, self.samples(schema, channel, message))
+
+    def samples(self, schema, channel, message) -> list:
+        """Decode one message into its (parent, child, t_ns, quat xyzw, translation) samples
+        (no graph needed: a reading thread can decode ahead of `add_samples`)."""
         entry = self._decoders.get(channel.id)
         if entry is None:
             entry = self._decoders[channel.id] = self._decoder(schema, channel)
@@ -198,6 +203,10 @@ class PoseMessageReader:
         except Exception as e:  # a malformed payload surfaces from deep inside the decoder
             raise DecodeError(f"channel {channel.topic}: cannot decode {schema.name} message at "
                               f"log time {message.log_time} ns: {e}") from e
+        return samples
+
+    def add_samples(self, graph: FrameGraph, channel, samples: list) -> int:
+        """Add samples from `samples` to `graph`; returns how many were added."""
         static = _is_static_topic(channel.topic)
         for parent, child, t_ns, q, t in samples:
             graph.add(clean_frame(parent), clean_frame(child), t_ns, np.asarray(q),

@@ -306,7 +306,9 @@ def test_cli_exits_3_and_says_what_was_lost(tmp_path, monkeypatch, capsys):
     code, out, err = _cli(monkeypatch, capsys, "annotate", tmp_path / "cut.mcap", "--weights",
                           _checkpoint(tmp_path), "--quiet")
     assert code == 3, err
-    assert "cut off" in out and (tmp_path / "cut.motion.mcap").is_file()
+    text = " ".join(out.replace("│", " ").split())  # the summary table, unwrapped
+    assert "input damaged" in text and "cut off" in text and "without its footer" in text
+    assert (tmp_path / "cut.motion.mcap").is_file()
 
 
 def test_cli_annotates_with_a_given_checkpoint(tmp_path, monkeypatch, capsys):
@@ -386,6 +388,23 @@ def test_failure_mid_way_leaves_no_file(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "tiny.safetensors"]
 
 
+def test_write_error_in_the_writer_thread_surfaces_and_leaves_no_file(tmp_path, monkeypatch):
+    """An encoder error (raised in the write-behind thread) reaches the caller; no file is left."""
+    from workbench.outputs import MotionChannelWriter
+
+    src = _drive_log(tmp_path / "in.mcap", n_sweeps=5)
+    weights = _checkpoint(tmp_path)
+
+    def failing(self, sweep, frame):
+        if frame.index == 1:
+            raise ValueError("cannot encode")
+
+    monkeypatch.setattr(MotionChannelWriter, "write", failing)
+    with pytest.raises(ValueError, match="cannot encode"):
+        annotate_log(src, weights=weights)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "tiny.safetensors"]
+
+
 def test_not_mcap_is_refused_by_the_library(tmp_path):
     """annotate_log on a non-MCAP file raises NotMcapError before loading any model."""
     junk = tmp_path / "junk.mcap"
@@ -420,16 +439,18 @@ def test_rerun_mcap_check_and_convert_accept_the_output(tmp_path):
     assert (tmp_path / "o.rrd").stat().st_size > 0
 
 
-def test_cli_on_the_bundled_demo_log(tmp_path, monkeypatch, capsys):
-    """`workbench annotate examples/demo.mcap` (its first second) with the shipped weights."""
+@pytest.mark.parametrize("shipped", [True, False], ids=["shipped-weights", "tiny-checkpoint"])
+def test_cli_on_the_bundled_demo_log(tmp_path, monkeypatch, capsys, shipped):
+    """`workbench annotate examples/demo.mcap` (its first 2 s) exits 0 with motion channels."""
     if not DEMO.is_file():
         pytest.skip(f"the bundled demo log {DEMO} is absent (examples/make_demo.py makes it)")
-    if not default_weights_path().is_file():
-        pytest.skip(f"the shipped weights {default_weights_path()} are absent; the CLI path is "
-                    "tested with a tiny checkpoint in test_cli_annotates_with_a_given_checkpoint")
+    if shipped and not default_weights_path().is_file():
+        pytest.skip(f"the shipped weights {default_weights_path()} are absent; the tiny-checkpoint "
+                    "case runs the same command with --weights")
     out = tmp_path / "demo.motion.mcap"
-    code, stdout, err = _cli(monkeypatch, capsys, "annotate", DEMO, "-o", out, "--end", "1.0",
-                             "--json")
+    weights = [] if shipped else ["--weights", _checkpoint(tmp_path)]
+    code, stdout, err = _cli(monkeypatch, capsys, "annotate", DEMO, "-o", out, "--end", "2.0",
+                             "--json", *weights)
     assert code == 0, err
     assert json.loads(stdout)["sweeps"] >= 5
     with open(out, "rb") as f:

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -176,8 +174,12 @@ def test_driver_killed_mid_batch_resumes_without_redoing(tmp_path, ckpt):
         assert proc.poll() is None, proc.stderr.read().decode()
         assert time.monotonic() < deadline, "no log finished in time"
         time.sleep(0.05)
+    workers = _descendants(proc.pid)  # the forkserver and the worker(s)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    while any(_alive(p) for p in workers):  # orphans would hold memory or publish late
+        assert time.monotonic() < deadline, f"workers outlived their driver: {workers}"
+        time.sleep(0.05)
     finished = {p: p.stat().st_mtime_ns for p in out.glob("*.motion.mcap")
                 if Path(str(p) + ".done.json").exists()}
     assert 1 <= len(finished) < 4
@@ -190,6 +192,30 @@ def test_driver_killed_mid_batch_resumes_without_redoing(tmp_path, ckpt):
     for j in report.jobs:
         assert sha256_of(j["output"]) == j["output_sha256"]
     assert not list((out / ".batch" / "staging").glob("*")) and not list(out.glob(".*.tmp"))
+
+
+def _descendants(pid: int) -> list[int]:
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    out, frontier = [], [pid]
+    while frontier:
+        kids = [c for c, pp in parents.items() if pp in frontier]
+        out += kids
+        frontier = kids
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def test_lost_ledger_is_rebuilt_from_sidecars(tmp_path, ckpt):

@@ -25,6 +25,7 @@ from readers import MissingPose, Sweep, open_log
 from readers.mcap_io import McapSource
 from readers.writer import Compression, LogWriter, atomic_path
 from workbench import __version__
+from workbench._write_behind import WriteBehind
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig, cell_values_at
@@ -50,6 +51,7 @@ class AnnotateConfig:
     topics: OutputTopics = OutputTopics()
     compression: Compression | None = None  # None: follow the input's chunks
     chunk_size_bytes: int = 4 * 1024 * 1024
+    write_behind: bool = True  # encode, compress and write in a second thread (see _write_behind)
     max_gap_ns: int = 300_000_000
     device: str = "cpu"
     grid: GridConfig | None = None  # None: the model's own grid
@@ -154,8 +156,8 @@ def annotate_log(
     """Annotate one log; see the module docstring. Returns what happened.
 
     `progress(done_sweeps, total_sweeps_or_None)` is called after each sweep, `on_frame(sweep,
-    frame)` with each sweep's results once they are written. `model`: an AMDNet already loaded
-    from `weights` (batch workers load it once for many logs).
+    frame)` with each sweep's results once they are queued for writing. `model`: an AMDNet
+    already loaded from `weights` (batch workers load it once for many logs).
     Raises typed `WorkbenchError`s for bad input (not MCAP, no LiDAR, no poses without
     `no_ego_motion`, an output that exists without `overwrite`, ...), before any work where it
     can. A damaged input is no error: it is annotated as far as it can be read, and
@@ -215,26 +217,15 @@ def annotate_log(
                        separate_large_bytes=_LARGE_MESSAGE_BYTES) as w:
             copier = _Copier(source, w)
             motion = MotionChannelWriter(w, config.encoding, config.topics)
-            for item in log.records():
-                if not isinstance(item, Sweep):
-                    copier.message(*item)
-                    continue
-                copier.message(*item.meta["record"])
-                t0 = time.perf_counter()
-                frame, reset = _process(item, stream, tracker, adapter, grid, config)
-                summary.model_seconds += time.perf_counter() - t0
-                if reset is not None:
-                    summary.resets[reset] = summary.resets.get(reset, 0) + 1
-                motion.write(item, frame)
-                if recorder is not None:
-                    recorder.log_frame(item, frame)
-                if on_frame is not None:
-                    on_frame(item, frame)
-                summary.sweeps += 1
-                summary.moving_objects += len(frame.objects)
-                track_ids.update(o.track_id for o in frame.objects)
-                if progress is not None:
-                    progress(summary.sweeps, total)
+            behind = WriteBehind(enabled=config.write_behind, name="annotate-writer")
+            try:
+                _annotate_records(log, behind, copier, motion, stream, tracker, adapter, grid,
+                                  config, summary, track_ids, total, recorder, progress, on_frame)
+            except BaseException:
+                behind.close(abort=True)
+                raise
+            behind.close()
+            problems = len(source.health.problems)
             for att in source.iter_attachments():
                 w.add_attachment(att.name, att.media_type, att.data, att.log_time, att.create_time)
                 summary.copied_attachments += 1
@@ -253,6 +244,7 @@ def annotate_log(
                 "input": input_path.name,
             })
             summary.copied_messages = copier.messages
+            lost_records = len(source.health.problems) > problems  # attachments/metadata
         ok = True
     finally:
         if recorder is not None:
@@ -262,11 +254,39 @@ def annotate_log(
     summary.skipped = {k: v for k, v in (("missing_pose", sk.missing_pose), ("empty", sk.empty),
                                          ("undecodable", sk.undecodable)) if v}
     summary.skipped_examples = list(sk.examples[:5])
-    summary.health_ok = log.health.ok
-    summary.health = "" if log.health.ok else "; ".join(log.health.describe())
+    summary.health_ok = log.health.ok and not lost_records
+    summary.health = "" if summary.health_ok else "; ".join(log.health.describe())
     summary.rrd = str(rrd_path) if rrd_path is not None else None
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _annotate_records(log, behind: WriteBehind, copier: _Copier, motion: MotionChannelWriter,
+                      stream, tracker: Tracker, adapter: InputAdapter, grid: GridConfig,
+                      config: AnnotateConfig, summary: AnnotateSummary, track_ids: set[int],
+                      total: int | None, recorder, progress, on_frame) -> None:
+    """The one pass: copy every record and run each sweep through the model, objects and the
+    tracker. The writes go to `behind`'s thread, in log order, and overlap the model."""
+    for item in log.records():
+        if not isinstance(item, Sweep):
+            behind.submit(copier.message, *item)
+            continue
+        behind.submit(copier.message, *item.meta["record"])
+        t0 = time.perf_counter()
+        frame, reset = _process(item, stream, tracker, adapter, grid, config)
+        summary.model_seconds += time.perf_counter() - t0
+        if reset is not None:
+            summary.resets[reset] = summary.resets.get(reset, 0) + 1
+        behind.submit(motion.write, item, frame)
+        if recorder is not None:
+            recorder.log_frame(item, frame)
+        if on_frame is not None:
+            on_frame(item, frame)
+        summary.sweeps += 1
+        summary.moving_objects += len(frame.objects)
+        track_ids.update(o.track_id for o in frame.objects)
+        if progress is not None:
+            progress(summary.sweeps, total)
 
 
 def _process(sweep: Sweep, stream, tracker: Tracker, adapter: InputAdapter, grid: GridConfig,

@@ -269,6 +269,10 @@ def batch_cmd(
     force: bool = typer.Option(False, "--force", help="Redo logs that are already done."),
     state_dir: Optional[Path] = typer.Option(None, "--state-dir",
                                              help="Ledger folder (default OUT/.batch)."),
+    lidar_topic: Optional[str] = typer.Option(None, "--lidar-topic", help="LiDAR topic (auto)."),
+    pose_source: Optional[str] = typer.Option(None, "--pose-source", help="'tf' or a pose topic (auto)."),
+    encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N (local engine)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     json_report: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
@@ -283,16 +287,20 @@ def batch_cmd(
     from workbench.annotate import AnnotateConfig
     from workbench.batch import BatchConfig, EngineKind, run_batch
     from workbench.batch.display import batch_progress, print_report
+    from workbench.outputs import Encoding
 
     if out is None:
         raise typer.BadParameter("--out DIR is required")
     try:
-        kind = EngineKind(engine)
+        kind, enc = EngineKind(engine), Encoding(encoding)
     except ValueError:
-        raise typer.BadParameter(f"--engine must be local or ray, got {engine!r}")
+        raise typer.BadParameter(f"--engine must be local or ray and --encoding foxglove or "
+                                 f"ros2, got {engine!r} and {encoding!r}")
+    annotate = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, encoding=enc,
+                              device=device)
     config = BatchConfig(out=out, workers=workers, engine=kind, address=address,
                          weights=None if weights is None else str(weights),
-                         annotate=AnnotateConfig(), retry_failed=retry_failed, force=force,
+                         annotate=annotate, retry_failed=retry_failed, force=force,
                          dry_run=dry_run, state_dir=None if state_dir is None else str(state_dir))
     with batch_progress(enabled=not quiet and not json_report and not dry_run) as progress:
         report = run_batch(srcs, config, progress=progress)

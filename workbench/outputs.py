@@ -38,7 +38,6 @@ from mcap_ros2._dynamic import serialize_dynamic
 from readers import Sweep
 from readers.ros2_encode import header, pointcloud2
 from readers.ros2_msgdefs import msgdef
-from readers.transforms import from_xyz_yaw, to_quat_xyzw
 from readers.writer import LogWriter
 from workbench.frame import MotionFrame
 from workbench.grid import cell_centers
@@ -63,12 +62,22 @@ def _set_time(ts, t_ns: int) -> None:
     ts.seconds, ts.nanos = divmod(int(t_ns), 1_000_000_000)
 
 
-def _set_pose(pose, m: np.ndarray) -> None:
-    q, t = to_quat_xyzw(m)
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in t)
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
-        float(v) for v in q
-    )
+def _yaw_quat_xyzw(yaw_rad: float) -> tuple[float, float, float, float]:
+    # A rotation about +z only: xyzw = (0, 0, sin(yaw/2), cos(yaw/2)); no matrix round trip
+    # (scipy's from_matrix costs ~0.1 ms, three times per object per frame).
+    return 0.0, 0.0, float(np.sin(yaw_rad / 2)), float(np.cos(yaw_rad / 2))
+
+
+def _set_pose(pose, x: float, y: float, z: float, yaw_rad: float) -> None:
+    pose.position.x, pose.position.y, pose.position.z = float(x), float(y), float(z)
+    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+     pose.orientation.w) = _yaw_quat_xyzw(yaw_rad)
+
+
+def _pose_dict(x: float, y: float, z: float, yaw_rad: float) -> dict:
+    """geometry_msgs/Pose as a dict for mcap_ros2."""
+    return {"position": {"x": float(x), "y": float(y), "z": float(z)},
+            "orientation": dict(zip("xyzw", _yaw_quat_xyzw(yaw_rad)))}
 
 
 def _packed(name: str, offset: int, dtype: int) -> PackedElementField:
@@ -86,7 +95,7 @@ def _grid_msg(frame: MotionFrame, names: list[str], layers: np.ndarray) -> Grid:
     g = frame.grid
     msg = Grid(frame_id=frame.frame_id, column_count=W, row_stride=W * 4 * K, cell_stride=4 * K)
     _set_time(msg.timestamp, frame.t_ns)
-    _set_pose(msg.pose, from_xyz_yaw(g.x_min_m, g.y_min_m, 0.0, 0.0))
+    _set_pose(msg.pose, g.x_min_m, g.y_min_m, 0.0, 0.0)
     msg.cell_size.x = msg.cell_size.y = g.cell_m
     msg.fields.extend(_packed(n, 4 * k, _F32) for k, n in enumerate(names))
     msg.data = np.ascontiguousarray(layers.transpose(1, 2, 0), dtype="<f4").tobytes()  # (H, W, K)
@@ -148,14 +157,14 @@ class MotionChannelWriter:
             _set_time(e.timestamp, frame.t_ns)
             cx, cy, cz = (float(v) for v in obj.center_m)
             cube = e.cubes.add()
-            _set_pose(cube.pose, from_xyz_yaw(cx, cy, cz, obj.yaw_rad))
+            _set_pose(cube.pose, cx, cy, cz, obj.yaw_rad)
             cube.size.x, cube.size.y, cube.size.z = (float(v) for v in obj.size_m)
             cube.color.r, cube.color.g, cube.color.b, cube.color.a = 1.0, 0.5, 0.0, 0.4
             speed = obj.speed_mps
             arrow = e.arrows.add(shaft_length=max(speed, 1e-3), shaft_diameter=0.1,
                                  head_length=0.4, head_diameter=0.3)
             heading = float(np.arctan2(obj.velocity_mps[1], obj.velocity_mps[0]))
-            _set_pose(arrow.pose, from_xyz_yaw(cx, cy, cz + obj.size_m[2] / 2, heading))
+            _set_pose(arrow.pose, cx, cy, cz + obj.size_m[2] / 2, heading)
             arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = 1.0, 1.0, 0.0, 1.0
             for k, v in (("track_id", obj.track_id), ("speed_mps", f"{speed:.3f}"),
                          ("vx_mps", f"{obj.velocity_mps[0]:.3f}"),
@@ -175,14 +184,12 @@ class MotionChannelWriter:
         self.w.write_ros2(self.topics.velocity_grid, "sensor_msgs/msg/PointCloud2",
                           pointcloud2(t, fid, cells.reshape(-1), height=H), t)
         occ = np.clip(np.rint(frame.dynamic_prob * 100), 0, 100).astype(np.int8)
-        q, p = to_quat_xyzw(from_xyz_yaw(g.x_min_m, g.y_min_m, 0.0, 0.0))
         self.w.write_raw(self.w.ros2_channel(self.topics.dynamic_grid, _OCCUPANCY),
                          self._occupancy_cdr({
                              "header": header(t, fid),
                              "info": {"map_load_time": header(t, fid)["stamp"],
                                       "resolution": g.cell_m, "width": W, "height": H,
-                                      "origin": {"position": dict(zip("xyz", map(float, p))),
-                                                 "orientation": dict(zip("xyzw", map(float, q)))}},
+                                      "origin": _pose_dict(g.x_min_m, g.y_min_m, 0.0, 0.0)},
                          }, occ), t)
         self.w.write_ros2(self.topics.points, "sensor_msgs/msg/PointCloud2",
                           pointcloud2(t, fid, _point_records(sweep, frame)), t)
@@ -203,13 +210,10 @@ class MotionChannelWriter:
     def _markers(self, frame: MotionFrame) -> list[dict]:
         t, fid = frame.t_ns, frame.frame_id
 
-        def marker(mid: int, mtype: int, pose: np.ndarray, scale, color, text="", action=0):
-            q, p = to_quat_xyzw(pose)
+        def marker(mid: int, mtype: int, pose: dict, scale, color, text="", action=0):
             return {
                 "header": header(t, fid), "ns": "motion", "id": mid, "type": mtype,
-                "action": action,
-                "pose": {"position": dict(zip("xyz", map(float, p))),
-                         "orientation": dict(zip("xyzw", map(float, q)))},
+                "action": action, "pose": pose,
                 "scale": dict(zip("xyz", map(float, scale))),
                 "color": dict(zip("rgba", color)), "lifetime": {"sec": 0, "nanosec": 0},
                 "frame_locked": False, "points": [], "colors": [], "texture_resource": "",
@@ -217,17 +221,17 @@ class MotionChannelWriter:
                 "mesh_use_embedded_materials": False, "text": text,
             }
 
-        out = [marker(0, 1, np.eye(4), (0, 0, 0), (0, 0, 0, 0), action=3)]  # DELETEALL
+        out = [marker(0, 1, _pose_dict(0, 0, 0, 0), (0, 0, 0), (0, 0, 0, 0), action=3)]  # DELETEALL
         for obj in frame.objects:
             cx, cy, cz = (float(v) for v in obj.center_m)
             base = 3 * max(obj.track_id, 0)
             speed = obj.speed_mps
             heading = float(np.arctan2(obj.velocity_mps[1], obj.velocity_mps[0]))
-            out.append(marker(base + 1, 1, from_xyz_yaw(cx, cy, cz, obj.yaw_rad), obj.size_m,
+            out.append(marker(base + 1, 1, _pose_dict(cx, cy, cz, obj.yaw_rad), obj.size_m,
                               (1.0, 0.5, 0.0, 0.4)))
-            out.append(marker(base + 2, 0, from_xyz_yaw(cx, cy, cz + obj.size_m[2] / 2, heading),
+            out.append(marker(base + 2, 0, _pose_dict(cx, cy, cz + obj.size_m[2] / 2, heading),
                               (max(speed, 1e-3), 0.1, 0.1), (1.0, 1.0, 0.0, 1.0)))
-            out.append(marker(base + 3, 9, from_xyz_yaw(cx, cy, cz + obj.size_m[2], 0.0),
+            out.append(marker(base + 3, 9, _pose_dict(cx, cy, cz + obj.size_m[2], 0.0),
                               (0, 0, 0.5), (1.0, 1.0, 1.0, 1.0),
                               text=f"#{obj.track_id} {speed:.1f} m/s"))
         return out

@@ -6,6 +6,7 @@ import contextlib
 from typing import Iterator
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                            TimeElapsedColumn, TimeRemainingColumn)
 from rich.table import Table
@@ -51,5 +52,10 @@ def print_annotate_summary(summary) -> None:
         table.add_row("skipped sweeps", ", ".join(f"{k}: {v}" for k, v in summary.skipped.items()))
         for ex in summary.skipped_examples:
             table.add_row("", ex)
-    table.add_row("input health", "ok" if summary.health_ok else f"[red]{summary.health}[/red]")
+    if summary.health_ok:
+        table.add_row("input health", "ok")
+    else:  # what was lost, one finding a row; the output holds everything that could be read
+        for k, line in enumerate(summary.health.split("; ")):
+            table.add_row("input damaged" if k == 0 else "", f"[red]{escape(line)}[/red]")
+        table.add_row("", "annotated as far as the log could be read")
     console.print(table)

@@ -167,7 +167,7 @@ class Tracker:
 
     def reset(self) -> None:
         """End every track; the next update starts fresh (ids keep counting up)."""
-        self._ended.extend(self._tracks)
+        self._end(self._tracks)
         self._tracks = []
         self._t_ns = None
 
@@ -199,7 +199,7 @@ class Tracker:
             if di < 0:
                 tr.misses += 1
                 if not tr.confirmed or tr.misses > cfg.max_age:
-                    self._ended.append(tr)
+                    self._end([tr])
                     continue
             self._record(tr, di, F, Q)
             alive.append((tr, di))
@@ -223,6 +223,12 @@ class Tracker:
         tracks = self.update(t_ns, [Detection.from_object(o) for o in objects], world_from_sensor)
         return [dataclasses.replace(t.as_motion_object(), num_cells=objects[t.detection_index].num_cells)
                 for t in tracks if t.confirmed and t.detection_index >= 0]
+
+    def _end(self, tracks: list[_State]) -> None:
+        # Ended tracks are kept only for `track_boxes` (keep_history): a long annotate run
+        # would otherwise hold every track it ever started.
+        if self._keep_history:
+            self._ended.extend(tracks)
 
     def _all_tracks(self) -> list[_State]:
         """Every track so far, ended ones included (internal states; used by `track_boxes`)."""

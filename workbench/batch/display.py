@@ -64,8 +64,9 @@ def print_report(report) -> None:
     counts = ", ".join(f"{k}: {v}" for k, v in sorted(report.counts.items()))
     skipped = report.actions.get("skip-done", 0) + report.actions.get("adopt-done", 0)
     console.print(f"{report.total} logs ({counts}); {skipped} already done; {report.ran} "
-                  f"attempts run on {report.workers} {report.engine} workers; {report.sweeps} "
-                  f"sweeps in {report.seconds:.1f} s ({report.sweeps_per_s:.1f} sweeps/s)")
+                  f"attempts run on {report.workers} {report.engine} workers (started in "
+                  f"{report.engine_start_s:.1f} s); {report.sweeps} sweeps in "
+                  f"{report.seconds:.1f} s ({report.sweeps_per_s:.1f} sweeps/s)")
     if report.report_path:
         console.print(f"report: {report.report_path}")
 

@@ -99,6 +99,7 @@ class BatchReport:
     counts: dict[str, int] = field(default_factory=dict)  # status -> logs of this batch
     actions: dict[str, int] = field(default_factory=dict)  # plan action -> logs
     ran: int = 0  # attempts started this run
+    engine_start_s: float = 0.0  # starting the workers and loading their models (one-off)
     sweeps: int = 0  # annotated this run
     jobs: list[dict] = field(default_factory=list)
     report_path: str = ""
@@ -213,17 +214,18 @@ def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights:
             prog.failed += 1
         else:
             ledger.upsert_pending(p.job)
-            if p.action is Action.RETRY or cfg.force:
-                ledger.reset_attempts(p.job.key)
+            if p.previous in (Status.DONE.value, Status.FAILED.value, Status.QUARANTINED.value):
+                ledger.reset_attempts(p.job.key)  # a new run of it; an interrupted one goes on
             queue.append((0.0, i, p.job))
     heapq.heapify(queue)
     if not queue:
         if progress:
             progress(prog)
         return
+    t_start = time.monotonic()
     engine = _make_engine(cfg, weights, fault_env())
     report.workers = engine.workers
-    t_start = time.monotonic()
+    report.engine_start_s = time.monotonic() - t_start
     try:
         while queue or engine.in_flight():
             now = time.monotonic()

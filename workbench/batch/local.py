@@ -70,6 +70,7 @@ class LocalEngine:
         self._inflight: dict[Future, Job] = {}
         self._suspects: deque[Job] = deque()  # to be run alone after a pool broke
         self._ready: list[tuple[Job, JobOutcome]] = []
+        self._ensure_pool(workers)  # start now: a pool that cannot start stops the batch here
 
     def _ensure_pool(self, size: int) -> ProcessPoolExecutor:
         if self._pool is not None and self._pool_size != size:

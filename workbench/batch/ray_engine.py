@@ -20,7 +20,7 @@ from pathlib import Path
 
 from workbench.batch.jobs import Job, JobOutcome
 from workbench.batch.local import crash_outcome
-from workbench.errors import MissingDependencyError
+from workbench.errors import MissingDependencyError, WorkerStartError
 
 __all__ = ["RayEngine", "import_ray"]
 
@@ -80,6 +80,12 @@ class RayEngine:
                       "cuda" if gpus else device, cpus_per_actor, faults or {})
         self._idle = [self._new_actor() for _ in range(self.workers)]
         self._inflight: dict = {}  # ObjectRef -> (job, actor)
+        try:  # every actor has loaded the model: a pool that cannot start is no log's fault
+            ray.get([a.pid.remote() for a in self._idle])
+        except ray.exceptions.RayError as e:
+            self.close()
+            raise WorkerStartError(f"Ray actors die while starting (loading the model): "
+                                   f"{type(e).__name__}: {str(e)[:500]}") from None
 
     def _new_actor(self):
         return self._actor_cls.remote(*self._args)

@@ -19,10 +19,13 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import fnmatch
+import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import socket
 import tempfile
+import threading
 import time
 import traceback
 from pathlib import Path, PurePosixPath
@@ -38,6 +41,7 @@ __all__ = ["init_worker", "run_job", "fault_env", "staging_dir", "CRASH_ENV", "T
 CRASH_ENV = "WORKBENCH_BATCH_TEST_CRASH"
 TRANSIENT_ENV = "WORKBENCH_BATCH_TEST_TRANSIENT"
 _CRASH_EXIT_CODE = 86
+_ORPHAN_EXIT_CODE = 87
 _PR_SET_PDEATHSIG = 1
 
 _STATE: dict = {}  # this process's model, device and faults (set by init_worker)
@@ -50,11 +54,23 @@ def fault_env() -> dict[str, str]:
 
 
 def _die_with_parent() -> None:
-    """Linux: SIGKILL this worker when its parent dies, so a driver killed with -9 leaves no
-    orphan that could publish after a new driver has taken over."""
-    try:
+    """End this worker as soon as the driver dies, so a driver killed with -9 leaves no orphan
+    that could publish after a new driver has taken over (nor an idle one holding memory).
+
+    A pool worker does not notice on its own: it blocks on a queue whose write end it holds
+    itself. multiprocessing gives each child a sentinel of its parent (for forkserver
+    children, of the driver, not of the server), readable once the driver is gone.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        def watch() -> None:
+            multiprocessing.connection.wait([parent.sentinel])
+            os._exit(_ORPHAN_EXIT_CODE)
+
+        threading.Thread(target=watch, name="workbench-orphan-watch", daemon=True).start()
+    try:  # Linux, spawn children (their parent is the driver): the kernel's way too
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):  # not Linux: the pool's own EOF handling remains
+    except (OSError, AttributeError):
         pass
 
 
