@@ -1,6 +1,7 @@
 """Sweep reading throughput vs plain mcap iteration, side by side, per chunk compression.
 
-    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 5] [--breakdown]
+    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 5]
+        [--breakdown]
 
 For each of none / lz4 / zstd, writes a log of `--sweeps` PointCloud2 sweeps (32-byte points:
 x, y, z, intensity float32, t uint32 ns, ring uint16) with /tf at 20 Hz and a /tf_static mount,

@@ -3,8 +3,8 @@
 Reading a log is file I/O, decompression and CRC checks (C code that releases the GIL); turning
 a cloud into points is numpy copies (which release it too). Running the first in a thread while
 the caller does the second overlaps them. `fn` moves more per-item work into the thread (the
-log reader decodes its pose messages there, to balance the two threads). The queue is bounded (`depth` items), so memory stays
-flat; closing the generator stops the thread.
+log reader decodes its pose messages there, to balance the two threads). The queue is bounded
+(`depth` items), so memory stays flat; closing the generator stops the thread.
 """
 
 from __future__ import annotations

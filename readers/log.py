@@ -48,7 +48,6 @@ from workbench.errors import DecodeError, PoseError, WorkbenchError
 __all__ = ["Log", "MissingPose", "SkipReport", "open_log"]
 
 _POSE_MARGIN_NS = 2_000_000_000  # poses read around a time range, for its first/last sweeps
-_DECODE_IN_THREAD = os.environ.get("DIT") == "1"
 _MAX_PENDING = 32  # clouds queued at most while their poses settle
 
 
@@ -189,10 +188,6 @@ class Log:
             # cloud's, and doing them there leaves this thread the clouds (numpy, GIL released).
             if record[1].topic in pose_topics:
                 return record, reader.samples(*record)
-            if _DECODE_IN_THREAD and record[1].topic == self.lidar_topic:
-                now = record[2].log_time
-                if (start is None or now >= start) and (end is None or now < end):
-                    return record, self._decode(record)
             return record, None
 
         for record, samples in prefetch(records, fn=prepare):
@@ -200,7 +195,7 @@ class Log:
             now = message.log_time
             if channel.topic == self.lidar_topic:
                 if (start is None or now >= start) and (end is None or now < end):
-                    pending.append(samples if samples is not None else self._decode(record))
+                    pending.append(self._decode(record))
                 elif everything:
                     yield record
             elif channel.topic in pose_topics:

@@ -312,7 +312,8 @@ def test_s3_inputs_and_outputs(tmp_path, ckpt, s3_server):
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray", reason="the Ray engine needs the fleet extra (ray)")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             _node_ip_address="127.0.0.1")  # loopback only
     yield ray
     ray.shutdown()
 
@@ -344,8 +345,9 @@ def test_ray_cluster_survives_losing_a_node(tmp_path, ckpt):
 
     if ray.is_initialized():
         ray.shutdown()  # the module's local cluster: this test needs its own
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2})
-    worker_node = cluster.add_node(num_cpus=1)
+    cluster = Cluster(initialize_head=True,
+                      head_node_args={"num_cpus": 2, "node_ip_address": "127.0.0.1"})
+    worker_node = cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1")
     try:
         ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
         make_logs(tmp_path / "logs", 4, sweeps=6)
