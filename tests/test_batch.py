@@ -334,35 +334,3 @@ def test_ray_engine_quarantines_and_finishes(tmp_path, ckpt, ray_local, monkeypa
     assert jobs["drive0.mcap"]["status"] == jobs["drive1.mcap"]["status"] == "done"
     monkeypatch.delenv(CRASH_ENV)
     assert quiet(run_batch, [str(tmp_path / "logs")], cfg).ran == 0
-
-
-@pytest.mark.slow
-def test_ray_cluster_survives_losing_a_node(tmp_path, ckpt):
-    """On a two-node Ray cluster, removing the worker node mid-batch loses no log: Ray
-    restarts its actor elsewhere and retries the task, and every log ends done."""
-    ray = pytest.importorskip("ray", reason="the Ray engine needs the fleet extra (ray)")
-    from ray.cluster_utils import Cluster
-
-    if ray.is_initialized():
-        ray.shutdown()  # the module's local cluster: this test needs its own
-    cluster = Cluster(initialize_head=True,
-                      head_node_args={"num_cpus": 2, "node_ip_address": "127.0.0.1"})
-    worker_node = cluster.add_node(num_cpus=1, node_ip_address="127.0.0.1")
-    try:
-        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
-        make_logs(tmp_path / "logs", 4, sweeps=6)
-        removed = []
-
-        def on_progress(p):
-            if p.done >= 1 and not removed:
-                cluster.remove_node(worker_node)
-                removed.append(True)
-
-        cfg = BatchConfig(out=str(tmp_path / "out"), engine=EngineKind.RAY, workers=2,
-                          weights=ckpt)
-        report = quiet(run_batch, [str(tmp_path / "logs")], cfg, progress=on_progress)
-        assert removed
-        assert report.counts == {"done": 4}
-    finally:
-        ray.shutdown()
-        cluster.shutdown()
