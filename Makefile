@@ -14,8 +14,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The main job on the bundled sample log with the shipped weights: writes out/demo.motion.mcap
+# (the log plus motion channels) and out/demo.rrd (a rerun recording).
 demo: $(STAMP)
-	$(BIN)/workbench info examples/demo.mcap
+	mkdir -p out
+	$(BIN)/workbench annotate examples/demo.mcap -o out/demo.motion.mcap --rrd out/demo.rrd --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
