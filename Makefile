@@ -9,6 +9,9 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	# torch first, asked for by name: pip then takes the CPU build on disk (2.13.0+cpu).
+	# Resolved only as a dependency of the project, it picks PyPI's 2.13.0, a CUDA build of GBs.
+	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
