@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Regenerates docs/RESULTS.md's tables for the shipped weights (run from the project root).
+# Benchmark logs: `benchmark` preset, held-out seeds 0-2, 10 s each (simulated if absent).
+set -euo pipefail
+W=${WEIGHTS:-workbench/weights/amdnet_rnn.safetensors}
+OUT=${OUT:-results}
+BENCH_LOGS=${BENCH_LOGS:-runs/bench}
+mkdir -p "$OUT" "$BENCH_LOGS"
+.venv/bin/python - "$BENCH_LOGS" <<'PY'
+import sys
+from pathlib import Path
+from workbench.sim import preset_config, simulate_log
+for seed in range(3):
+    p = Path(sys.argv[1]) / f"benchmark_{seed:03d}.mcap"
+    if not p.exists():
+        simulate_log(preset_config("benchmark", seed=seed, duration_s=10), p)
+PY
+.venv/bin/workbench eval "$BENCH_LOGS"/benchmark_00{0,1,2}.mcap --out "$OUT/benchmark" \
+  --weights AMDNet-RNN="$W" --baselines zero,icp-pointwise,oracle --max-sweeps 60 --warmup 4 --force --quiet
+if [ -d ../shared/data/av2-sample/7fab2350 ]; then
+  .venv/bin/workbench import av2 ../shared/data/av2-sample/7fab2350 -o "$OUT/av2.mcap" --force
+  .venv/bin/workbench eval "$OUT/av2.mcap" --out "$OUT/av2" --weights AMDNet-RNN="$W" \
+    --baselines zero,icp-global,icp-pointwise,oracle --force --quiet
+fi
