@@ -120,7 +120,7 @@ def main() -> None:
         print("ray is not installed: Ray overhead not measured")
         return
     logs = _logs(work, args.ray_logs, args.ray_sweeps, args.sensor)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              _node_ip_address="127.0.0.1")  # loopback only
     try:
         overheads, whole = [], []

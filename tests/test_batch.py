@@ -312,7 +312,7 @@ def test_s3_inputs_and_outputs(tmp_path, ckpt, s3_server):
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray", reason="the Ray engine needs the fleet extra (ray)")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              _node_ip_address="127.0.0.1")  # loopback only
     yield ray
     ray.shutdown()
