@@ -86,7 +86,7 @@ class _Pending:
 
 
 def open_log(
-    path: str | os.PathLike, *, lidar_topic: str | None = None, pose_source: str | None = None,
+    path: "str | os.PathLike | McapSource", *, lidar_topic: str | None = None, pose_source: str | None = None,
     world_frame: str | None = None, start_ns: int | None = None, end_ns: int | None = None,
     untwist: bool = False, extrapolation_tolerance_ns: int = DEFAULT_TOLERANCE_NS,
     on_missing_pose: MissingPose = MissingPose.RAISE,
@@ -97,8 +97,10 @@ def open_log(
     `pose_source` is "tf" (the transform tree) or a pose topic (Odometry, PoseStamped,
     PoseInFrame). Either is auto-detected when the log has exactly one candidate. Raises
     `NotMcapError`, `SourceNotFoundError`, `AmbiguousSourceError` or `UnknownSchemaError`.
+    `path` may be an already opened `McapSource`, so a caller that inspected the log first does
+    not open (or, for a log without a summary, scan) it again.
     """
-    source = McapSource(path)
+    source = path if isinstance(path, McapSource) else McapSource(path)
     channels = list_channels(source)
     cands = find_candidates(channels, decoders)
     lidar = select_lidar(source.path, channels, cands, decoders, lidar_topic)
@@ -133,6 +135,11 @@ class Log:
         self._tolerance = int(tolerance_ns)
         self._on_missing = on_missing_pose
         self._lookahead = int(lookahead_ns)
+
+    @property
+    def source(self) -> McapSource:
+        """The log's low-level reader (schemas, channels, attachments, metadata, chunks)."""
+        return self._source
 
     @property
     def health(self) -> LogHealth:

@@ -184,12 +184,11 @@ def annotate_log(
                       f"gets an identity pose, so the model sees the ego's own motion as motion "
                       f"(use a no-odo checkpoint for such logs)", stacklevel=2)
     t0 = source.start_ns or 0
-    log = open_log(input_path, lidar_topic=config.lidar_topic,
+    log = open_log(source, lidar_topic=config.lidar_topic,
                    pose_source="none" if config.no_ego_motion else config.pose_source,
                    start_ns=None if config.start_s is None else t0 + round(config.start_s * 1e9),
                    end_ns=None if config.end_s is None else t0 + round(config.end_s * 1e9),
                    untwist=config.untwist, on_missing_pose=MissingPose.SKIP)
-    source = log._source  # the log's own McapSource: one read of the file
     grid = config.grid or model.config.grid
     stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns)
     tracker = Tracker(config.tracker)
