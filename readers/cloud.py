@@ -28,7 +28,7 @@ import numpy as np
 from readers.sweep import TIME_FIELD
 from workbench.errors import DecodeError
 
-__all__ = ["CloudDecoder", "DecodedCloud", "INTENSITY_NAMES", "TIME_NAMES",
+__all__ = ["CloudDecoder", "DecodedCloud", "packed_dtype", "INTENSITY_NAMES", "TIME_NAMES",
            "points_from_structured"]
 
 INTENSITY_NAMES = ("intensity", "reflectance", "i")
@@ -64,6 +64,25 @@ class CloudDecoder(Protocol):
     def decode(self, data: bytes) -> DecodedCloud:
         """Decode one message payload; raise `DecodeError` on malformed input."""
         ...
+
+
+def packed_dtype(what: str, fields: list[tuple[str, str, int]], stride: int,
+                 stride_name: str = "point stride") -> np.dtype:
+    """The numpy dtype of one packed point: `fields` are (name, numpy format, byte offset),
+    `stride` the bytes per point. Raises `DecodeError` for a field outside the stride or a
+    repeated name (shared by every packed-cloud decoder)."""
+    names, formats, offsets = [], [], []
+    for name, fmt, offset in fields:
+        size = np.dtype(fmt).itemsize
+        if offset + size > stride:
+            raise DecodeError(f"{what} field {name!r}: bytes [{offset}, {offset + size}) lie "
+                              f"outside {stride_name} {stride}")
+        if name in names:
+            raise DecodeError(f"{what}: field {name!r} appears twice")
+        names.append(name)
+        formats.append(fmt)
+        offsets.append(offset)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": stride})
 
 
 def _time_scale(col: np.ndarray, stamp_ns: int) -> tuple[str, float]:

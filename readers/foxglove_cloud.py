@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from readers.cloud import DecodedCloud, points_from_structured
+from readers.cloud import DecodedCloud, packed_dtype, points_from_structured
 from readers.pointcloud2 import MAX_POINT_STEP, MAX_POINTS
 from readers.posetrack import matrices_from_quat, normalise_quats
 from workbench.errors import DecodeError
@@ -28,22 +28,14 @@ _NUMERIC = {1: "<u1", 2: "<i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4"
 
 
 def _dtype(fields, stride: int) -> np.dtype:
-    names, formats, offsets = [], [], []
+    packed = []
     for f in fields:
         code = _NUMERIC.get(f.type)
         if code is None:
             raise DecodeError(f"foxglove.PointCloud field {f.name!r}: numeric type {f.type}; "
                               f"expected 1..8 (UINT8..FLOAT64)")
-        size = int(code[2])
-        if f.offset + size > stride:
-            raise DecodeError(f"foxglove.PointCloud field {f.name!r}: bytes "
-                              f"[{f.offset}, {f.offset + size}) lie outside point_stride {stride}")
-        if f.name in names:
-            raise DecodeError(f"foxglove.PointCloud: field {f.name!r} appears twice")
-        names.append(f.name)
-        formats.append(code)
-        offsets.append(f.offset)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": stride})
+        packed.append((f.name, code, f.offset))
+    return packed_dtype("foxglove.PointCloud", packed, stride, "point_stride")
 
 
 def _pose(msg) -> np.ndarray | None:

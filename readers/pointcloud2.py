@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from readers.cloud import DecodedCloud, points_from_structured
+from readers.cloud import DecodedCloud, packed_dtype, points_from_structured
 from workbench.errors import DecodeError
 
 __all__ = [
@@ -140,7 +140,7 @@ def parse_pointcloud2(buf) -> PointCloud2Header:
 def structured_dtype(fields, point_step: int, bigendian: bool) -> np.dtype:
     """The numpy dtype of one point: fields at their offsets, itemsize = point_step."""
     order = ">" if bigendian else "<"
-    names, formats, offsets = [], [], []
+    packed = []
     for f in fields:
         if not f.name or f.count == 0:
             continue
@@ -148,17 +148,9 @@ def structured_dtype(fields, point_step: int, bigendian: bool) -> np.dtype:
         if code is None:
             raise DecodeError(f"PointCloud2 field {f.name!r}: datatype {f.datatype}; expected "
                               f"1..8 (INT8..FLOAT64)")
-        size = int(code[1]) * f.count
-        if f.offset + size > point_step:
-            raise DecodeError(f"PointCloud2 field {f.name!r}: bytes [{f.offset}, {f.offset + size})"
-                              f" lie outside point_step {point_step}")
-        if f.name in names:
-            raise DecodeError(f"PointCloud2: field {f.name!r} appears twice")
-        names.append(f.name)
-        formats.append((order + code, (f.count,)) if f.count > 1 else order + code)
-        offsets.append(f.offset)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                     "itemsize": point_step})
+        packed.append((f.name, (order + code, (f.count,)) if f.count > 1 else order + code,
+                       f.offset))
+    return packed_dtype("PointCloud2", packed, point_step, "point_step")
 
 
 def structured_view(buf, h: PointCloud2Header) -> np.ndarray:
