@@ -53,9 +53,13 @@ class LogHealth:
         if self.ok and not self.problems and not self.time_backwards:
             return ["healthy" + ("" if self.checked else " (structure only; not fully read)")]
         lines = list(self.problems)
-        if self.messages_lost or not self.messages_lost_exact:
-            bound = "" if self.messages_lost_exact else "at least "
-            lines.append(f"messages lost: {bound}{self.messages_lost}")
+        if self.messages_lost_exact:
+            if self.messages_lost:
+                lines.append(f"messages lost: {self.messages_lost}")
+        elif self.messages_lost:
+            lines.append(f"messages lost: at least {self.messages_lost}")
+        else:  # the lost part held no index that could be counted (e.g. a cut-off summary)
+            lines.append("messages lost: unknown (no index left to count them)")
         for topic, n in sorted(self.time_backwards.items()):
             lines.append(f"time goes backwards {n} time(s) on {topic}")
         return lines

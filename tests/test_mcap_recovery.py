@@ -294,3 +294,14 @@ def test_missing_file_raises_a_typed_error(tmp_path):
     from workbench.errors import WorkbenchError
     with pytest.raises(WorkbenchError, match="not a file"):
         McapSource(tmp_path / "nope.mcap")
+
+
+def test_describe_never_says_at_least_zero():
+    """A loss that could not be counted reads "unknown", not "at least 0"."""
+    from readers.mcap_health import LogHealth
+
+    uncounted = LogHealth(truncated=True, messages_lost=0, messages_lost_exact=False)
+    counted = LogHealth(truncated=True, messages_lost=3, messages_lost_exact=False)
+    assert "messages lost: unknown (no index left to count them)" in uncounted.describe()
+    assert "messages lost: at least 3" in counted.describe()
+    assert not any("lost" in line for line in LogHealth(truncated=True).describe())
