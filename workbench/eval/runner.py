@@ -185,7 +185,7 @@ class ModelMethod:
         self.name = name
         self.meta = dict(meta or {})
         self._stream = MotionStream(model, device=device)
-        self._cols: list[int] | None = None
+        self._adapter = self._new_adapter()
 
     @classmethod
     def from_checkpoint(cls, name: str, path: str | os.PathLike, device: str = "cpu") -> "ModelMethod":
@@ -201,21 +201,19 @@ class ModelMethod:
 
     def reset(self) -> None:
         self._stream.reset()
-        self._cols = None
+        self._adapter = self._new_adapter()
+
+    def _new_adapter(self):
+        from workbench.inputs import InputAdapter
+
+        # The same input conventions as annotate (intensity scale, road height), fixed per log.
+        return InputAdapter(self._stream.config.point_features)
 
     def predict(self, frame: EvalFrame) -> np.ndarray:
         from workbench.grid import cell_values_at
 
         sw = frame.sweep
-        if self._cols is None:
-            want = self._stream.config.point_features
-            missing = [f for f in want if f not in sw.fields]
-            if missing:
-                raise InputError(f"model {self.name!r} needs point fields {list(want)}; the cloud "
-                                 f"has {list(sw.fields)} (missing {missing})")
-            self._cols = [sw.fields.index(f) for f in want]
-        result = self._stream.step(np.ascontiguousarray(sw.points[:, self._cols]),
-                                   sw.world_from_sensor, int(sw.t_ns))
+        result = self._stream.step(self._adapter(sw), sw.world_from_sensor, int(sw.t_ns))
         return cell_values_at(self._stream.grid, result.velocity, sw.xyz[:, :2])
 
 
