@@ -4,11 +4,14 @@
         [--sensor vlp32c] [--grid-m 25.6] [--rounds 1] [--skip-ray] [--work DIR]
 
 (a) The same `--logs` simulated logs run through `run_batch` (local engine, `force`) with 1
-worker (torch on all cores) and with 2 workers (torch on cores // 2 each), alternating over
-`--rounds`; wall time covers the whole batch, pool start and model loads included (the
-forkserver, which imports torch once per driver, is started by an untimed warm-up run). Target: 2 workers >= 1.6x the sweeps/s of 1 worker on this 2-core machine.
+worker (torch on all cores) and with 2 workers (torch on cores // 2 each: the same thread
+budget, printed with each figure), alternating over `--rounds`; wall time covers the whole
+batch, worker start and model loads included (the forkserver, which imports torch once per
+driver, is started by an untimed warm-up run). Target: 2 workers >= 1.6x the sweeps/s of 1
+worker on this 2-core machine.
 (b) `--ray-logs` logs of `--ray-sweeps` sweeps (>= 100) through the Ray engine (2 actors on a
-local `ray.init(num_cpus=2)`, started before the clock: a cluster exists before a batch) and the
+local `ray.init(num_cpus=2)` on 127.0.0.1, started before the clock: a cluster exists before
+a batch) and the
 local engine (2 workers), alternating. Overhead per log = (ray - local) / local wall time with
 each engine's one-off worker start (processes up, model loaded: `BatchReport.engine_start_s`)
 taken out, since it is paid once per batch, not per log; the whole-batch figure with it is
@@ -101,27 +104,38 @@ def main() -> None:
     logs = _logs(work, args.logs, args.sweeps, args.sensor)
     # Untimed: starts the forkserver (it imports torch once for the life of the driver)
     _run(logs[:1], work / "out_warmup", weights, 1, "local")
+    from workbench.batch.local import cpu_count
+
     one, two = [], []
     for r in range(args.rounds):
         for workers, acc in ((1, one), (2, two)):
             wall, sweeps, _ = _run(logs, work / f"out_{workers}", weights, workers, "local")
             acc.append(sweeps / wall)
-            print(f"round {r + 1}: local {workers} worker(s): {sweeps} sweeps in {wall:.1f} s = "
-                  f"{sweeps / wall:.2f} sweeps/s ({_load()})", flush=True)
+            threads = max(1, cpu_count() // workers)  # what LocalEngine gives each worker
+            print(f"round {r + 1}: local {workers} worker(s) x {threads} torch thread(s): "
+                  f"{sweeps} sweeps in {wall:.1f} s = {sweeps / wall:.2f} sweeps/s ({_load()})",
+                  flush=True)
     speedup = statistics.median(two) / statistics.median(one)
     print(f"2 workers / 1 worker throughput: {speedup:.2f}x (median of {args.rounds}); target "
           f">= {TARGET_SPEEDUP}: {'met' if speedup >= TARGET_SPEEDUP else 'MISSED'}", flush=True)
 
     if args.skip_ray:
         return
+    # Loopback only: Ray turns 127.0.0.1 into the machine's outward address unless it sees a
+    # single-node machine (tests/test_batch_ray.py says how); read when Ray is imported.
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     try:
         import ray
+        from ray._private import ray_constants
     except ImportError:
         print("ray is not installed: Ray overhead not measured")
         return
+    ray_constants.ENABLE_RAY_CLUSTER = False
     logs = _logs(work, args.ray_logs, args.ray_sweeps, args.sensor)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             _node_ip_address="127.0.0.1")  # loopback only
+             _node_ip_address="127.0.0.1")
+    nodes = {n["NodeManagerAddress"] for n in ray.nodes()}
+    assert nodes == {"127.0.0.1"}, f"Ray is not on loopback: {nodes}"
     try:
         overheads, whole = [], []
         for r in range(args.rounds):

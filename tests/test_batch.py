@@ -1,61 +1,36 @@
-"""`workbench batch`: local engine, ledger, retries, crashes, driver kill/resume, rebuild, S3, Ray."""
+"""`workbench batch`: local engine, ledger, retries, crashes, timeouts, driver kill/resume,
+rebuild, S3. The Ray engine is in test_batch_ray.py."""
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
-import warnings
+import urllib.request
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from readers.mcap_io import McapSource
-from tests._readers import write_drive
-from tests.model_helpers import small_model
+from tests._batch import by_name, make_logs, quiet, write_checkpoint
 from workbench.annotate import AnnotateConfig
-from workbench.batch import (BatchConfig, EngineKind, batch_status, rebuild_ledger, run_batch)
+from workbench.batch import (BatchConfig, batch_status, rebuild_ledger, run_batch)
 from workbench.batch.jobs import job_key
 from workbench.batch.sources import sha256_of
-from workbench.batch.worker import CRASH_ENV, TRANSIENT_ENV
-from workbench.model import save_checkpoint
+from workbench.batch.worker import CRASH_ENV, HANG_ENV, TRANSIENT_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> str:
-    path = tmp_path_factory.mktemp("ckpt") / "small.safetensors"
-    save_checkpoint(path, small_model())
-    return str(path)
-
-
-def make_logs(folder: Path, n: int, *, corrupt: bool = False, sweeps: int = 3) -> list[Path]:
-    """`n` small drives (the last one in a subfolder) and optionally a corrupt `bad.mcap`."""
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for i in range(n):
-        p = folder / ("sub" if i == n - 1 else "") / f"drive{i}.mcap"
-        p.parent.mkdir(exist_ok=True)
-        write_drive(p, n_sweeps=sweeps, speed=4.0 + i)
-        paths.append(p)
-    if corrupt:
-        (folder / "bad.mcap").write_bytes(b"this is not an MCAP log" * 10)
-    return paths
-
-
-def by_name(report) -> dict[str, dict]:
-    return {Path(j["input"]).name: j for j in report.jobs}
-
-
-def quiet(fn, *a, **kw):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the drives have no per-point time: untwist warns
-        return fn(*a, **kw)
+    return write_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +133,25 @@ def test_worker_crash_is_retried_then_quarantined(tmp_path, ckpt, monkeypatch):
     assert jobs["drive0.mcap"]["crashes"] == jobs["drive2.mcap"]["crashes"] == 0
 
 
+@pytest.mark.slow
+def test_hung_worker_is_killed_then_quarantined_as_timeout(tmp_path, ckpt, monkeypatch):
+    """A log whose worker hangs past the job timeout has that worker killed and replaced; it is
+    retried up to max_attempts, then quarantined as a timeout, and the one slot does the rest."""
+    make_logs(tmp_path / "logs", 2)
+    monkeypatch.setenv(HANG_ENV, "drive0.mcap")
+    report = quiet(run_batch, [str(tmp_path / "logs")],
+                   BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt,
+                               job_timeout_s=6.0, max_attempts=2, backoff_s=0.05))
+    jobs = by_name(report)
+    hung = jobs["drive0.mcap"]
+    assert (hung["status"], hung["error_kind"], hung["error_class"]) == (
+        "quarantined", "timeout", "JobTimeout")
+    assert hung["attempts"] == 2 and hung["crashes"] == 0
+    assert jobs["drive1.mcap"]["status"] == "done"
+    killed = int(re.search(r"worker process (\d+)", hung["error"]).group(1))
+    assert not _alive(killed)
+
+
 def test_driver_killed_mid_batch_resumes_without_redoing(tmp_path, ckpt):
     """`kill -9` of the driver after its first log: the re-run redoes no finished log, leaves
     no partial output, and finishes the rest."""
@@ -254,6 +248,21 @@ def test_job_key_follows_model_config_and_input():
     assert job_key("a" * 64, "b" * 64, AnnotateConfig(), "0.2.0") != base
 
 
+def test_job_timeout_must_be_positive(tmp_path, ckpt):
+    """`--job-timeout 0` is a ConfigError naming the option (the CLI exits 2), before any work."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+    from workbench.errors import ConfigError
+
+    log = make_logs(tmp_path / "logs", 1)[0]
+    res = CliRunner().invoke(app, ["batch", str(log), "--out", str(tmp_path / "out"),
+                                   "--weights", ckpt, "--job-timeout", "0"])
+    assert isinstance(res.exception, ConfigError)
+    assert "--job-timeout must be > 0" in str(res.exception)
+    assert not (tmp_path / "out" / ".batch").exists()
+
+
 def test_second_driver_on_the_same_folder_is_refused(tmp_path, ckpt):
     """Only one driver writes a ledger: a second one gets BatchLockedError."""
     from workbench.batch.ledger import Ledger
@@ -267,6 +276,22 @@ def test_second_driver_on_the_same_folder_is_refused(tmp_path, ckpt):
 
 # -- S3 (moto server on 127.0.0.1) ---------------------------------------------------------------
 
+class _RequestLog(logging.Handler):
+    """The moto server's request lines ("GET /bucket/key HTTP/1.1"), from werkzeug's log."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        m = re.search(r"([A-Z]+ /\S*) HTTP/", record.getMessage())  # may be in ANSI colours
+        if m:
+            self.lines.append(m.group(1))
+
+    def gets(self, path: str) -> int:
+        return self.lines.count(f"GET {path}")
+
+
 @pytest.fixture
 def s3_server(monkeypatch):
     pytest.importorskip("s3fs", reason="S3 needs the fleet extra (s3fs)")
@@ -279,10 +304,21 @@ def s3_server(monkeypatch):
         monkeypatch.setenv(k, v)
     import fsspec
 
+    log = _RequestLog()
+    werkzeug = logging.getLogger("werkzeug")
+    level = werkzeug.level
+    werkzeug.setLevel(logging.INFO)
+    werkzeug.addHandler(log)
+    # moto's backends live in this process, across servers: start from an empty account
+    urllib.request.urlopen(urllib.request.Request(f"http://{host}:{port}/moto-api/reset",
+                                                  method="POST")).close()
     fsspec.filesystem("s3").clear_instance_cache()
     fs = fsspec.filesystem("s3", skip_instance_cache=True)
     fs.mkdir("s3://fleet")
+    fs.requests = log
     yield fs
+    werkzeug.removeHandler(log)
+    werkzeug.setLevel(level)
     fsspec.filesystem("s3").clear_instance_cache()
     server.stop()
 
@@ -307,30 +343,20 @@ def test_s3_inputs_and_outputs(tmp_path, ckpt, s3_server):
     assert quiet(run_batch, ["s3://fleet/raw"], cfg).ran == 0
 
 
-# -- Ray (optional extra) --------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def ray_local():
-    ray = pytest.importorskip("ray", reason="the Ray engine needs the fleet extra (ray)")
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             _node_ip_address="127.0.0.1")  # loopback only
-    yield ray
-    ray.shutdown()
-
-
-@pytest.mark.slow
-def test_ray_engine_quarantines_and_finishes(tmp_path, ckpt, ray_local, monkeypatch):
-    """The Ray engine runs the same jobs: corrupt log quarantined, a crashing actor's log
-    quarantined after Ray's bounded retries, the rest done; a re-run does no work."""
-    make_logs(tmp_path / "logs", 3, corrupt=True)
-    monkeypatch.setenv(CRASH_ENV, "drive2.mcap")
-    cfg = BatchConfig(out=str(tmp_path / "out"), engine=EngineKind.RAY, workers=2, weights=ckpt,
-                      max_crashes=2)
-    jobs = by_name(quiet(run_batch, [str(tmp_path / "logs")], cfg))
-    assert jobs["bad.mcap"]["status"] == "quarantined"
-    assert jobs["bad.mcap"]["error_class"] == "NotMcapError"
-    assert jobs["drive2.mcap"]["status"] == "quarantined"
-    assert jobs["drive2.mcap"]["error_class"] == "WorkerCrash"
-    assert jobs["drive0.mcap"]["status"] == jobs["drive1.mcap"]["status"] == "done"
-    monkeypatch.delenv(CRASH_ENV)
-    assert quiet(run_batch, [str(tmp_path / "logs")], cfg).ran == 0
+def test_s3_input_reads(tmp_path, ckpt, s3_server):
+    """Counted in the server's request log: a first run GETs each input twice (the planner's
+    digest, the worker's download), a forced re-run once (digest cached by ETag), a re-run of
+    done work never."""
+    fs = s3_server
+    for p in make_logs(tmp_path / "logs", 2):
+        fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
+    cfg = BatchConfig(out="s3://fleet/annotated", workers=1, weights=ckpt,
+                      state_dir=str(tmp_path / "state"))
+    inputs = ["/fleet/raw/drive0.mcap", "/fleet/raw/drive1.mcap"]
+    gets = []
+    for c in (cfg, replace(cfg, force=True), cfg):
+        fs.requests.lines.clear()
+        report = quiet(run_batch, ["s3://fleet/raw"], c)
+        assert report.counts == {"done": 2}
+        gets.append([fs.requests.gets(path) for path in inputs])
+    assert gets == [[2, 2], [1, 1], [0, 0]]

@@ -273,6 +273,9 @@ def batch_cmd(
     pose_source: Optional[str] = typer.Option(None, "--pose-source", help="'tf' or a pose topic (auto)."),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N (local engine)."),
+    job_timeout: Optional[float] = typer.Option(
+        None, "--job-timeout", help="Seconds one log may take on a worker before the worker is "
+                                    "killed and the log retried, then quarantined (default: none)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     json_report: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
@@ -301,7 +304,8 @@ def batch_cmd(
     config = BatchConfig(out=out, workers=workers, engine=kind, address=address,
                          weights=None if weights is None else str(weights),
                          annotate=annotate, retry_failed=retry_failed, force=force,
-                         dry_run=dry_run, state_dir=None if state_dir is None else str(state_dir))
+                         dry_run=dry_run, state_dir=None if state_dir is None else str(state_dir),
+                         job_timeout_s=job_timeout)
     with batch_progress(enabled=not quiet and not json_report and not dry_run) as progress:
         report = run_batch(srcs, config, progress=progress)
     if json_report:

@@ -6,6 +6,9 @@ The driver is the only writer of the ledger. Retry policy per outcome:
 - TransientError / I/O: retried after `backoff_s * 2**(attempt-1)` (capped at
   `backoff_max_s`) until `max_attempts` attempts, then failed.
 - a worker crash: retried until `max_crashes` crashes, then quarantined.
+- past `job_timeout_s`: the engine kills and replaces the worker; the job is retried with the
+  transient backoff until `max_attempts` attempts, then quarantined (error kind "timeout":
+  a log that hangs every time is as stuck as a deterministic error).
 - a bug (any other exception): failed with its traceback; the batch goes on, and the
   report and exit status say so loudly.
 
@@ -58,6 +61,9 @@ class BatchConfig:
     backoff_max_s: float = 60.0
     state_dir: str | None = None  # ledger, lock, report (default: <out>/.batch or a cache)
     digest_threads: int = 4
+    # Wall time one attempt may take on a worker before it is killed. None: no limit, since
+    # a log takes anything from seconds (100 MB on a GPU) to hours (5 GB on a CPU).
+    job_timeout_s: float | None = None
 
 
 @dataclass
@@ -122,11 +128,11 @@ def _make_engine(cfg: BatchConfig, weights: str, faults: dict[str, str]):
         from workbench.batch.ray_engine import RayEngine
 
         return RayEngine(cfg.workers, weights=weights, device=cfg.annotate.device, faults=faults,
-                         address=cfg.address)
+                         address=cfg.address, job_timeout_s=cfg.job_timeout_s)
     from workbench.batch.local import LocalEngine, cpu_count
 
     return LocalEngine(cfg.workers or cpu_count(), weights=weights, device=cfg.annotate.device,
-                       faults=faults)
+                       faults=faults, job_timeout_s=cfg.job_timeout_s)
 
 
 def _clean_staging(out: str) -> None:
@@ -146,6 +152,8 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
                           f"{config.max_attempts} and {config.max_crashes}")
     if config.workers is not None and config.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {config.workers}")
+    if config.job_timeout_s is not None and not config.job_timeout_s > 0:
+        raise ConfigError(f"--job-timeout must be > 0 seconds, got {config.job_timeout_s}")
     t0 = time.time()
     state = Path(config.state_dir) if config.state_dir else default_state_dir(config.out)
     refs = resolve_sources(list(srcs), exclude=config.out)
@@ -235,7 +243,9 @@ def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights:
                 engine.submit(replace(job, attempt=ledger.get(job.key)["attempts"]))
                 report.ran += 1
                 prog.running += 1
-            wait = 0.5 if not queue else max(0.01, min(0.5, queue[0][0] - now))
+            # every slot busy: the poll returns as soon as one is free, so no need to spin
+            wait = (0.5 if not queue or engine.free_slots() == 0
+                    else max(0.01, min(0.5, queue[0][0] - now)))
             if not engine.in_flight():
                 time.sleep(wait)  # only backed-off retries are left
             for job, outcome in engine.poll(wait):
@@ -269,12 +279,14 @@ def _record(job: Job, o: JobOutcome, cfg: BatchConfig, ledger: Ledger,
         ledger.mark_error(o, Status.QUARANTINED if final else Status.PENDING, crashes=crashes)
         if not final:
             return time.monotonic()
-    elif o.error_kind is ErrorKind.TRANSIENT and row["attempts"] < cfg.max_attempts:
+    elif (o.error_kind in (ErrorKind.TRANSIENT, ErrorKind.TIMEOUT)
+          and row["attempts"] < cfg.max_attempts):
         ledger.mark_error(o, Status.PENDING)
         delay = min(cfg.backoff_max_s, cfg.backoff_s * 2 ** (row["attempts"] - 1))
         return time.monotonic() + delay
     else:
-        status = (Status.QUARANTINED if o.error_kind is ErrorKind.DETERMINISTIC
+        status = (Status.QUARANTINED
+                  if o.error_kind in (ErrorKind.DETERMINISTIC, ErrorKind.TIMEOUT)
                   else Status.FAILED)
         ledger.mark_error(o, status)
     prog.failed += 1

@@ -37,6 +37,7 @@ class ErrorKind(str, enum.Enum):
     TRANSIENT = "transient"
     BUG = "bug"  # not a WorkbenchError: recorded with its traceback, the batch goes on
     CRASH = "crash"  # the worker process died (segfault, OOM kill, os._exit)
+    TIMEOUT = "timeout"  # past --job-timeout: the worker was killed and replaced
 
 
 def _plain(v):

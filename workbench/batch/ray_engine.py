@@ -10,16 +10,23 @@ Fault tolerance is Ray's own, bounded: an actor that dies (its node removed, a c
 kill) is restarted up to `max_restarts` times and its task retried up to `max_task_retries`
 times. When Ray gives up, the job comes back as a crash counting `max_task_retries + 1`
 attempts, and the actor is replaced so the pool keeps its size.
+
+A job past `job_timeout_s` (counted from its submission to an idle actor) is ended by killing
+its actor (`ray.cancel(force=True)` is refused for actor tasks) without restart; a new actor
+replaces it and takes work once it has loaded the model, so its start is not charged to the
+next job's timeout.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
+import time
 from pathlib import Path
 
 from workbench.batch.jobs import Job, JobOutcome
-from workbench.batch.local import crash_outcome
+from workbench.batch.local import crash_outcome, timeout_outcome
 from workbench.errors import MissingDependencyError, WorkerStartError
 
 __all__ = ["RayEngine", "import_ray"]
@@ -61,12 +68,13 @@ class RayEngine:
     def __init__(self, workers: int | None, *, weights: str, device: str = "cpu",
                  faults: dict[str, str] | None = None, address: str | None = None,
                  cpus_per_actor: int = 1, max_restarts: int = 2,
-                 max_task_retries: int = 1) -> None:
+                 max_task_retries: int = 1, job_timeout_s: float | None = None) -> None:
         ray = import_ray()
         self._ray = ray
+        self.job_timeout_s = job_timeout_s
         self._owns_ray = not ray.is_initialized()
-        if self._owns_ray:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        if self._owns_ray:  # "local": a new instance (or RAY_ADDRESS), never a stray one
+            ray.init(address=address or "local", include_dashboard=False, log_to_driver=False)
         resources = ray.cluster_resources()
         gpus = int(resources.get("GPU", 0))
         self.workers = workers or (gpus if gpus else max(1, int(resources.get("CPU", 1)) // cpus_per_actor))
@@ -79,7 +87,8 @@ class RayEngine:
         self._args = (Path(weights).name, ray.put(Path(weights).read_bytes()),
                       "cuda" if gpus else device, cpus_per_actor, faults or {})
         self._idle = [self._new_actor() for _ in range(self.workers)]
-        self._inflight: dict = {}  # ObjectRef -> (job, actor)
+        self._inflight: dict = {}  # ObjectRef -> (job, actor, deadline)
+        self._starting: dict = {}  # ObjectRef of a replacement's pid() -> actor
         try:  # every actor has loaded the model: a pool that cannot start is no log's fault
             ray.get([a.pid.remote() for a in self._idle])
         except ray.exceptions.RayError as e:
@@ -96,19 +105,36 @@ class RayEngine:
     def in_flight(self) -> int:
         return len(self._inflight)
 
+    def _replace(self) -> None:
+        actor = self._new_actor()
+        self._starting[actor.pid.remote()] = actor
+
     def submit(self, job: Job) -> None:
         actor = self._idle.pop()
-        self._inflight[actor.run.remote(job)] = (job, actor)
+        deadline = time.monotonic() + self.job_timeout_s if self.job_timeout_s else math.inf
+        self._inflight[actor.run.remote(job)] = (job, actor, deadline)
 
     def poll(self, timeout: float) -> list[tuple[Job, JobOutcome]]:
         ray = self._ray
-        if not self._inflight:
+        refs = list(self._inflight) + list(self._starting)
+        if not refs:
             return []
-        ready, _ = ray.wait(list(self._inflight), num_returns=len(self._inflight),
-                            timeout=timeout)
+        deadline = min((d for _, _, d in self._inflight.values()), default=math.inf)
+        ready, _ = ray.wait(refs, num_returns=len(refs),
+                            timeout=max(0.0, min(timeout, deadline - time.monotonic())))
         results = []
         for ref in ready:
-            job, actor = self._inflight.pop(ref)
+            if ref in self._starting:
+                actor = self._starting.pop(ref)
+                try:
+                    ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    raise WorkerStartError(f"a replacement Ray actor died while starting "
+                                           f"(loading the model): {type(e).__name__}: "
+                                           f"{str(e)[:500]}") from None
+                self._idle.append(actor)
+                continue
+            job, actor, _ = self._inflight.pop(ref)
             try:
                 results.append((job, ray.get(ref)))
                 self._idle.append(actor)
@@ -121,14 +147,22 @@ class RayEngine:
                          f"{type(e).__name__}: {str(e)[:500]}",
                     crashes=self._max_task_retries + 1)))
                 ray.kill(actor, no_restart=True)
-                self._idle.append(self._new_actor())
+                self._replace()
+        now = time.monotonic()
+        for ref, (job, actor, deadline) in list(self._inflight.items()):
+            if now >= deadline:
+                del self._inflight[ref]
+                ray.kill(actor, no_restart=True)  # ends its task with it
+                results.append((job, timeout_outcome(
+                    job, self.job_timeout_s, f"its Ray actor {actor._actor_id.hex()[:12]}")))
+                self._replace()
         return results
 
     def close(self) -> None:
-        for actor in self._idle:
+        actors = (self._idle + [a for _, a, _ in self._inflight.values()]
+                  + list(self._starting.values()))
+        for actor in actors:
             self._ray.kill(actor, no_restart=True)
-        for _, actor in self._inflight.values():
-            self._ray.kill(actor, no_restart=True)
-        self._idle, self._inflight = [], {}
+        self._idle, self._inflight, self._starting = [], {}, {}
         if self._owns_ray:
             self._ray.shutdown()

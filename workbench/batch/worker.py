@@ -9,9 +9,11 @@ WorkbenchErrors and OSError (I/O) -> retry; anything else is a bug, returned wit
 traceback. A worker that dies returns nothing: the engine reports the crash.
 
 Test-only fault injection: the driver passes `faults` read from the environment variables
-WORKBENCH_BATCH_TEST_CRASH / WORKBENCH_BATCH_TEST_TRANSIENT (each a glob over input file
-names). Matching logs make the worker `os._exit` / raise a TransientError. Unset, they do
-nothing; nothing in production sets them.
+WORKBENCH_BATCH_TEST_CRASH / _TRANSIENT / _HANG (each a glob over input file names): matching
+logs make the worker `os._exit`, raise a TransientError, or sleep for an hour (a hung worker).
+WORKBENCH_BATCH_TEST_GATE=<dir> holds every job at a gate: the worker writes
+`<dir>/<input name>.<pid>.started`, then waits until `<dir>/open` exists (so a test can act
+while jobs are known to be in flight). Unset, they do nothing; nothing in production sets them.
 """
 
 from __future__ import annotations
@@ -36,10 +38,16 @@ from workbench.batch.store import file_sha256, open_store
 from workbench.errors import (CheckpointError, DeterministicError, InputChangedError,
                               TransientError, WorkbenchError)
 
-__all__ = ["init_worker", "run_job", "fault_env", "staging_dir", "CRASH_ENV", "TRANSIENT_ENV"]
+__all__ = ["init_worker", "run_job", "fault_env", "staging_dir", "CRASH_ENV", "TRANSIENT_ENV",
+           "HANG_ENV", "GATE_ENV"]
 
 CRASH_ENV = "WORKBENCH_BATCH_TEST_CRASH"
 TRANSIENT_ENV = "WORKBENCH_BATCH_TEST_TRANSIENT"
+HANG_ENV = "WORKBENCH_BATCH_TEST_HANG"
+GATE_ENV = "WORKBENCH_BATCH_TEST_GATE"
+_FAULT_ENVS = (("crash", CRASH_ENV), ("transient", TRANSIENT_ENV), ("hang", HANG_ENV),
+               ("gate", GATE_ENV))
+_HANG_S = 3600.0
 _CRASH_EXIT_CODE = 86
 _ORPHAN_EXIT_CODE = 87
 _PR_SET_PDEATHSIG = 1
@@ -49,8 +57,7 @@ _STATE: dict = {}  # this process's model, device and faults (set by init_worker
 
 def fault_env() -> dict[str, str]:
     """The test-only fault globs from the driver's environment (empty when unset)."""
-    return {k: os.environ[env] for k, env in (("crash", CRASH_ENV), ("transient", TRANSIENT_ENV))
-            if os.environ.get(env)}
+    return {k: os.environ[env] for k, env in _FAULT_ENVS if os.environ.get(env)}
 
 
 def _die_with_parent() -> None:
@@ -110,6 +117,13 @@ def _inject_faults(job: Job) -> None:
         os._exit(_CRASH_EXIT_CODE)
     if "transient" in faults and fnmatch.fnmatch(name, faults["transient"]):
         raise TransientError(f"injected transient fault for {name} (test hook {TRANSIENT_ENV})")
+    if "gate" in faults:
+        gate = Path(faults["gate"])
+        (gate / f"{name}.{os.getpid()}.started").touch()
+        while not (gate / "open").exists():
+            time.sleep(0.02)
+    if "hang" in faults and fnmatch.fnmatch(name, faults["hang"]):
+        time.sleep(_HANG_S)
 
 
 def run_job(job: Job) -> JobOutcome:
