@@ -3,6 +3,9 @@
 Writes are atomic: records go to a hidden temp file in the destination's directory, which is
 fsynced and renamed onto the final path only when the writer closes cleanly. On error the temp
 file is removed, so a half-written log never sits at the final path.
+
+The records are written by `readers._mcap_write.ChunkedMcapWriter` (the file mcap's own
+`Writer` writes, plus a compression level, which mcap's lacks).
 """
 
 from __future__ import annotations
@@ -15,12 +18,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType
 from mcap_protobuf.schema import build_file_descriptor_set
 from mcap_ros2._dynamic import serialize_dynamic
 
+from readers._mcap_write import CODECS, ChunkedMcapWriter, nbytes
 from readers.ros2_msgdefs import msgdef
-from workbench.errors import OutputExistsError, WorkbenchError
+from workbench.errors import ConfigError, OutputExistsError, WorkbenchError
 
 __all__ = ["Compression", "LogWriter", "atomic_path"]
 
@@ -92,6 +96,9 @@ class LogWriter:
     `chunk_size` bytes. So large messages never share chunks with small ones, and reading one
     small topic does not decompress point clouds. Buffered memory is at most about
     `chunk_size` per lane.
+    `compression_level`: the codec's level (zstd -131072..22, default 3: level 1 compresses
+    ~1.8x faster for a ~6 % larger file; lz4 0..16, default 0, 3 and up is its slow HC mode);
+    None is the codec's default. Not allowed with `Compression.NONE`.
     """
 
     def __init__(
@@ -105,16 +112,27 @@ class LogWriter:
         protect: tuple = (),
         library: str = "",
         separate_large_bytes: int | None = None,
+        compression_level: int | None = None,
     ) -> None:
         from workbench import __version__
+
+        if compression_level is not None:
+            if compression is Compression.NONE:
+                raise ConfigError(f"compression_level {compression_level} given for an "
+                                  f"uncompressed output; expected lz4 or zstd compression")
+            _, lo, hi = CODECS[compression.value]
+            if not isinstance(compression_level, int) or not lo <= compression_level <= hi:
+                raise ConfigError(f"{compression.value} compression level must be an integer in "
+                                  f"[{lo}, {hi}], got {compression_level!r}")
 
         self._atomic = atomic_path(path, overwrite=overwrite, protect=protect)
         self.path = Path(path)
         self._compression = compression
+        self._level = compression_level
         self._chunk_size = chunk_size
         self._profile = profile
         self._library = library or f"motion-workbench {__version__}"
-        self._writer: Writer | None = None
+        self._writer: ChunkedMcapWriter | None = None
         self._stream = None
         self._schemas: dict[tuple[str, str], int] = {}
         self._channels: dict[str, int] = {}
@@ -130,13 +148,8 @@ class LogWriter:
     def __enter__(self) -> "LogWriter":
         tmp = self._atomic.__enter__()
         self._stream = open(tmp, "wb")
-        self._writer = Writer(
-            self._stream,
-            chunk_size=self._chunk_size,
-            compression=self._compression.to_mcap(),
-            index_types=IndexType.ALL,
-            enable_crcs=True,
-        )
+        self._writer = ChunkedMcapWriter(self._stream, chunk_size=self._chunk_size,
+                                         codec=self._compression.value, level=self._level)
         self._writer.start(profile=self._profile, library=self._library)
         return self
 
@@ -151,7 +164,7 @@ class LogWriter:
             self._atomic.__exit__(exc_type, exc, tb)
 
     @property
-    def mcap(self) -> Writer:
+    def mcap(self) -> ChunkedMcapWriter:
         assert self._writer is not None, "use LogWriter as a context manager"
         return self._writer
 
@@ -216,19 +229,22 @@ class LogWriter:
 
     # -- messages ----------------------------------------------------------------------------
     def write_raw(
-        self, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+        self, channel_id: int, data, log_time_ns: int, publish_time_ns: int | None = None,
         sequence: int | None = None,
     ) -> None:
+        """`data`: the message's bytes, or a list / tuple of bytes-like parts (C-contiguous
+        buffers such as numpy arrays) whose concatenation they are: written into the chunk
+        without being joined first, so they must not change until the writer closes."""
         if sequence is None:
             sequence = self._sequence.get(channel_id, 0)
             self._sequence[channel_id] = sequence + 1
         if self._large is not None:
-            lane = self._lane_of.setdefault(channel_id,
-                                            channel_id if len(data) >= self._large else 0)
+            size = nbytes(data)
+            lane = self._lane_of.setdefault(channel_id, channel_id if size >= self._large else 0)
             self._lanes.setdefault(lane, []).append(
                 (channel_id, int(log_time_ns), data,
                  int(log_time_ns if publish_time_ns is None else publish_time_ns), sequence))
-            self._lane_bytes[lane] = self._lane_bytes.get(lane, 0) + len(data)
+            self._lane_bytes[lane] = self._lane_bytes.get(lane, 0) + size
             if self._lane_bytes[lane] >= self._chunk_size:
                 self._flush_lane(lane)
             return

@@ -7,7 +7,8 @@ import pytest
 
 from workbench.errors import ConfigError
 from workbench.grid import GridConfig, cell_centers
-from workbench.objects import ObjectConfig, extract_objects, min_area_rect, points_in_box
+from workbench.objects import (ObjectConfig, extract_objects, min_area_rect, point_cell_index,
+                               points_in_box)
 
 GRID = GridConfig.square(10.0)  # 100 x 100 cells of 0.2 m
 
@@ -152,3 +153,32 @@ def test_mismatched_shapes_are_rejected():
     """A velocity grid that does not match the GridConfig raises a ConfigError naming both shapes."""
     with pytest.raises(ConfigError, match=r"\(2, 100, 100\).*\(2, 50, 50\)"):
         extract_objects(np.zeros((2, 50, 50)), np.zeros((50, 50)), GRID, None)
+
+
+def test_boxes_fitted_together_match_each_box_alone():
+    """Boxes fitted together (vectorised rectangles and heights) equal each blob's on its own."""
+    rng = np.random.default_rng(3)
+    blobs = [(_rect_mask(-6.0, -6.0, 3.0, 1.6, 0.5), (3.0, 1.0)),
+             (_rect_mask(0.0, 0.0, 4.0, 2.0, -0.3), (-2.0, 4.0)),
+             (_rect_mask(5.0, 4.0, 1.0, 1.0), (0.0, -2.5))]
+    xyz = np.c_[rng.uniform(-10, 10, (20_000, 2)), rng.uniform(-2.5, 1.5, 20_000)]
+    together = extract_objects(*_frame(blobs), GRID, xyz)
+    alone = [extract_objects(*_frame([b]), GRID, xyz)[0] for b in blobs]
+    assert len(together) == 3
+    for obj in alone:
+        (match,) = [o for o in together if np.allclose(o.center_m[:2], obj.center_m[:2])]
+        np.testing.assert_array_equal(match.center_m, obj.center_m)
+        np.testing.assert_array_equal(match.size_m, obj.size_m)
+        assert match.yaw_rad == obj.yaw_rad
+
+
+def test_point_cells_given_by_the_caller_give_the_same_objects():
+    """Passing point_cell_index(grid, xyz) changes nothing; a wrong length is a ConfigError."""
+    velocity, prob = _frame([(_rect_mask(1.0, -2.0, 4.0, 2.0, 0.4), (3.0, 0.0))])
+    xyz = np.random.default_rng(0).uniform([-12, -12, -2], [12, 12, 1], (5000, 3))
+    (a,) = extract_objects(velocity, prob, GRID, xyz)
+    (b,) = extract_objects(velocity, prob, GRID, xyz, point_cells=point_cell_index(GRID, xyz))
+    np.testing.assert_array_equal(a.center_m, b.center_m)
+    np.testing.assert_array_equal(a.size_m, b.size_m)
+    with pytest.raises(ConfigError, match="point_cells"):
+        extract_objects(velocity, prob, GRID, xyz, point_cells=np.zeros(3, np.int64))

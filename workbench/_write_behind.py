@@ -1,20 +1,76 @@
-"""Run an output's writes in order in one background thread, behind the compute that feeds it.
+"""Pipeline stages in background threads, around the compute that sits between them.
 
-annotate's writes are protobuf/CDR encoding, MCAP chunking, CRCs, zstd/lz4 compression and file
-I/O: mostly C code and large numpy copies that release the GIL. Queued to a thread, they overlap
-the model's forward pass instead of adding to it. The queue is bounded (`depth` jobs), so memory
-stays flat: the producer waits when the writer falls behind.
+annotate runs in three stages: reading and decoding a sweep (`read_ahead`), the model (the
+caller's thread), and everything after it (`WriteBehind`: objects, tracker, encoding, MCAP
+chunking, CRCs, compression, file I/O). The model (torch), numpy's large array operations,
+zstd/lz4 and file I/O release the GIL, so on a machine with a core beside the model's the stages
+run at the same time instead of one after the other. Every queue is bounded, so memory stays
+flat whatever the log's length: a fast stage waits for a slow one.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
-from typing import Callable
+from typing import Callable, Iterable, Iterator, TypeVar
 
-__all__ = ["WriteBehind"]
+__all__ = ["WriteBehind", "read_ahead"]
 
+T = TypeVar("T")
 _STOP = None
+_END = object()
+
+
+class _Raised:
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+def read_ahead(items: Iterable[T], *, depth: int = 2, name: str = "read-ahead") -> Iterator[T]:
+    """Yield `items`, iterated in a daemon thread up to `depth` ahead of the consumer (so give
+    it coarse items: a small record each would keep it only `depth` records ahead). An
+    exception of the iteration is re-raised here, in order; closing this generator stops the
+    thread and closes `items`' iterator.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    it = iter(items)
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            for item in it:
+                if not put(item):
+                    return
+            put(_END)
+        except BaseException as e:  # handed to the consumer, which raises it
+            put(_Raised(e))
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.start()
+    try:
+        while True:
+            x = q.get()
+            if x is _END:
+                return
+            if isinstance(x, _Raised):
+                raise x.exc
+            yield x
+    finally:
+        stop.set()
+        thread.join()
 
 
 class WriteBehind:

@@ -5,6 +5,12 @@ channels, messages with their log_time, publish_time, sequence and data, attachm
 metadata), and each LiDAR sweep also goes through the streaming model, object extraction and
 the tracker, whose results are written as new channels (`workbench.outputs`).
 
+The pass runs in three concurrent stages (`workbench._annotate_pass`): reading ahead of the
+model, the model, and everything after it behind it. With torch on one thread
+(`torch_threads=1`, the CLI's default on a 2-core machine: the fastest end to end there, see
+bench/bench_annotate.py) the model has a core to itself and the rest of the pipeline runs on
+the other.
+
 Reset rule (the model's hidden state and the tracker start afresh): a time gap above
 `max_gap_ns`, time going backwards or repeating, and a sweep without a pose (skipped sweeps
 leave a gap). The output is written atomically beside its final path and never over the input.
@@ -13,28 +19,29 @@ leave a gap). The output is written atomically beside its final path and never o
 from __future__ import annotations
 
 import json
+import os
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from readers import MissingPose, Sweep, open_log
 from readers.mcap_io import McapSource
-from readers.writer import Compression, LogWriter, atomic_path
+from readers.writer import Compression, LogWriter
 from workbench import __version__
+from workbench._annotate_pass import AfterModel, Copier, annotate_records
 from workbench._write_behind import WriteBehind
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.frame import MotionFrame
-from workbench.grid import GridConfig, cell_values_at
+from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
-from workbench.objects import ObjectConfig, extract_objects
+from workbench.objects import ObjectConfig
 from workbench.outputs import Encoding, MotionChannelWriter, OutputTopics
 from workbench.tracking import Tracker, TrackerConfig
 
-__all__ = ["AnnotateConfig", "AnnotateSummary", "annotate_log", "default_output_path"]
+__all__ = ["AnnotateConfig", "AnnotateSummary", "annotate_log", "default_output_path",
+           "default_torch_threads"]
 
 _LARGE_MESSAGE_BYTES = 64 * 1024
 
@@ -50,8 +57,12 @@ class AnnotateConfig:
     encoding: Encoding = Encoding.FOXGLOVE
     topics: OutputTopics = OutputTopics()
     compression: Compression | None = None  # None: follow the input's chunks
+    # zstd outputs only. Level 1 compresses ~1.8x faster than zstd's default 3 (~20 ms less a
+    # 130k-point frame) for a ~6 % larger file; None: zstd's default.
+    zstd_level: int | None = 1
     chunk_size_bytes: int = 4 * 1024 * 1024
-    write_behind: bool = True  # encode, compress and write in a second thread (see _write_behind)
+    pipelined: bool = True  # False: read, model and write one after the other, in one thread
+    torch_threads: int | None = None  # set for the call (then restored); None: leave torch's
     max_gap_ns: int = 300_000_000
     device: str = "cpu"
     grid: GridConfig | None = None  # None: the model's own grid
@@ -86,6 +97,15 @@ class AnnotateSummary:
         return json.dumps({**asdict(self), "fps": self.fps}, indent=2)
 
 
+def default_torch_threads(cores: int | None = None) -> int:
+    """torch threads for annotate on a machine with `cores` (default: this one's): all but one,
+    which the stages around the model use (reading, decoding, objects, encoding, compression).
+    So 1 on a 2-core machine, where it is the fastest end to end (bench/bench_annotate.py:
+    torch on 2 threads makes the model faster alone, but then it and the pipeline share cores)."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, cores - 1)
+
+
 def default_output_path(input_path: str | Path) -> Path:
     p = Path(input_path)
     return p.with_name(p.stem + ".motion.mcap")
@@ -107,39 +127,6 @@ def _load_model(weights: str | Path | None, device: str, model=None):
     return model, path, checkpoint_sha256(path)
 
 
-class _Copier:
-    """Registers the input's schemas and channels in the output and copies records verbatim."""
-
-    def __init__(self, source: McapSource, w: LogWriter) -> None:
-        self.w = w
-        self._schema_ids: dict[int, int] = {0: 0}
-        for sid, s in sorted(source.schemas.items()):
-            self._schema_ids[sid] = w.mcap.register_schema(s.name, s.encoding, s.data)
-        self._channel_ids: dict[int, int] = {}
-        for cid, c in sorted(source.channels.items()):
-            self._add_channel(c)
-        self.messages = 0
-
-    def _add_channel(self, c) -> int:
-        if c.schema_id not in self._schema_ids:  # a channel whose schema the summary lacked
-            self._schema_ids[c.schema_id] = 0
-        new = self.w.mcap.register_channel(c.topic, c.message_encoding,
-                                           self._schema_ids[c.schema_id], dict(c.metadata))
-        self._channel_ids[c.id] = new
-        return new
-
-    def message(self, schema, channel, message) -> None:
-        cid = self._channel_ids.get(channel.id)
-        if cid is None:
-            if schema is not None and channel.schema_id not in self._schema_ids:
-                self._schema_ids[channel.schema_id] = self.w.mcap.register_schema(
-                    schema.name, schema.encoding, schema.data)
-            cid = self._add_channel(channel)
-        self.w.write_raw(cid, message.data, message.log_time, message.publish_time,
-                         sequence=message.sequence)
-        self.messages += 1
-
-
 def annotate_log(
     input_path: str | Path,
     output_path: str | Path | None = None,
@@ -155,8 +142,9 @@ def annotate_log(
 ) -> AnnotateSummary:
     """Annotate one log; see the module docstring. Returns what happened.
 
-    `progress(done_sweeps, total_sweeps_or_None)` is called after each sweep, `on_frame(sweep,
-    frame)` with each sweep's results once they are queued for writing. `model`: an AMDNet
+    `progress(done_sweeps, total_sweeps_or_None)` is called after each sweep's model step,
+    `on_frame(sweep, frame)` with each sweep's results, in log order, from the writer thread
+    when `config.pipelined` (once its channels are written). `model`: an AMDNet
     already loaded from `weights` (batch workers load it once for many logs).
     Raises typed `WorkbenchError`s for bad input (not MCAP, no LiDAR, no poses without
     `no_ego_motion`, an output that exists without `overwrite`, ...), before any work where it
@@ -175,8 +163,16 @@ def annotate_log(
     if (config.start_s is not None and config.end_s is not None
             and config.end_s <= config.start_s):
         raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
+    threads = _TorchThreads(config.torch_threads)
     source = McapSource(input_path)  # not MCAP, missing: fail before loading the model
-    atomic_path(output_path, overwrite=overwrite, protect=(input_path,))  # checks only
+    compression = config.compression or _input_compression(source)
+    # Checks the output path and the compression level; the file is opened by `with` below.
+    writer = LogWriter(output_path, compression=compression, chunk_size=config.chunk_size_bytes,
+                       compression_level=config.zstd_level if compression is Compression.ZSTD
+                       else None,
+                       profile=source.header.profile if source.header else "",
+                       overwrite=overwrite, protect=(input_path,),
+                       separate_large_bytes=_LARGE_MESSAGE_BYTES)
 
     model, weights_path, sha = _load_model(weights, config.device, model)
     if config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
@@ -191,16 +187,13 @@ def annotate_log(
                    untwist=config.untwist, on_missing_pose=MissingPose.SKIP)
     grid = config.grid or model.config.grid
     stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns)
-    tracker = Tracker(config.tracker)
     adapter = InputAdapter(model.config.point_features)
-    compression = config.compression or _input_compression(source)
     counts = source.channel_message_counts if source.statistics is not None else {}
     total = sum(n for cid, n in counts.items()
                 if source.channels.get(cid) is not None
                 and source.channels[cid].topic == log.lidar_topic) if counts else None
 
     summary = AnnotateSummary(str(input_path), str(output_path))
-    track_ids: set[int] = set()
     recorder = None
     if rrd_path is not None:
         from viz.recorder import Recorder, VizConfig
@@ -210,16 +203,15 @@ def annotate_log(
         recorder.__enter__()
     ok = False
     try:
-        with LogWriter(output_path, compression=compression, chunk_size=config.chunk_size_bytes,
-                       profile=source.header.profile if source.header else "",
-                       overwrite=overwrite, protect=(input_path,),
-                       separate_large_bytes=_LARGE_MESSAGE_BYTES) as w:
-            copier = _Copier(source, w)
-            motion = MotionChannelWriter(w, config.encoding, config.topics)
-            behind = WriteBehind(enabled=config.write_behind, name="annotate-writer")
+        with threads, writer as w:
+            copier = Copier(source, w)
+            after = AfterModel(MotionChannelWriter(w, config.encoding, config.topics),
+                               Tracker(config.tracker), grid, config.objects, summary, recorder,
+                               on_frame)
+            behind = WriteBehind(enabled=config.pipelined, depth=3, name="annotate-writer")
             try:
-                _annotate_records(log, behind, copier, motion, stream, tracker, adapter, grid,
-                                  config, summary, track_ids, total, recorder, progress, on_frame)
+                annotate_records(log, behind, copier, after, stream, adapter, config.pipelined,
+                                 summary, total, progress)
             except BaseException:
                 behind.close(abort=True)
                 raise
@@ -248,7 +240,7 @@ def annotate_log(
     finally:
         if recorder is not None:
             recorder.__exit__(None if ok else RuntimeError, None, None)
-    summary.tracks = len(track_ids)
+    summary.tracks = len(after.track_ids)
     sk = log.skipped
     summary.skipped = {k: v for k, v in (("missing_pose", sk.missing_pose), ("empty", sk.empty),
                                          ("undecodable", sk.undecodable)) if v}
@@ -260,54 +252,26 @@ def annotate_log(
     return summary
 
 
-def _annotate_records(log, behind: WriteBehind, copier: _Copier, motion: MotionChannelWriter,
-                      stream, tracker: Tracker, adapter: InputAdapter, grid: GridConfig,
-                      config: AnnotateConfig, summary: AnnotateSummary, track_ids: set[int],
-                      total: int | None, recorder, progress, on_frame) -> None:
-    """The one pass: copy every record and run each sweep through the model, objects and the
-    tracker. The writes go to `behind`'s thread, in log order, and overlap the model."""
-    for item in log.records():
-        if not isinstance(item, Sweep):
-            behind.submit(copier.message, *item)
-            continue
-        behind.submit(copier.message, *item.meta["record"])
-        t0 = time.perf_counter()
-        frame, reset = _process(item, stream, tracker, adapter, grid, config)
-        summary.model_seconds += time.perf_counter() - t0
-        if reset is not None:
-            summary.resets[reset] = summary.resets.get(reset, 0) + 1
-        behind.submit(motion.write, item, frame)
-        if recorder is not None:
-            recorder.log_frame(item, frame)
-        if on_frame is not None:
-            on_frame(item, frame)
-        summary.sweeps += 1
-        summary.moving_objects += len(frame.objects)
-        track_ids.update(o.track_id for o in frame.objects)
-        if progress is not None:
-            progress(summary.sweeps, total)
+class _TorchThreads:
+    """Sets torch's intra-op thread count for a block (None: leaves it), then restores it."""
 
+    def __init__(self, n: int | None) -> None:
+        if n is not None and (not isinstance(n, int) or n < 1):
+            raise ConfigError(f"torch_threads must be a positive integer or None, got {n!r}")
+        self.n, self._before = n, None
 
-def _process(sweep: Sweep, stream, tracker: Tracker, adapter: InputAdapter, grid: GridConfig,
-             config: AnnotateConfig) -> tuple[MotionFrame, str | None]:
-    # With no_ego_motion the log was opened with pose source "none": every pose is identity.
-    step = stream.step(adapter(sweep), sweep.world_from_sensor, sweep.t_ns)
-    reset = step.reset_reason.value if step.reset else None
-    if step.reset:
-        tracker.reset()
-    xyz = np.ascontiguousarray(sweep.xyz)
-    dyn_mask = step.dynamic_prob >= config.objects.seg_threshold
-    point_values = cell_values_at(
-        grid, np.concatenate([step.velocity, dyn_mask[None].astype(np.float32)], 0), xyz[:, :2])
-    objects = extract_objects(step.velocity, step.dynamic_prob, grid, xyz, config.objects)
-    tracks = tracker.update_objects(sweep.t_ns, objects, sweep.world_from_sensor)
-    frame = MotionFrame(
-        t_ns=sweep.t_ns, index=sweep.index, grid=grid, velocity=step.velocity,
-        dynamic_prob=step.dynamic_prob, point_velocity=point_values[:, :2],
-        point_dynamic=point_values[:, 2] > 0.5, objects=tracks,
-        world_from_sensor=sweep.world_from_sensor, frame_id=sweep.frame_id,
-    )
-    return frame, reset
+    def __enter__(self) -> None:
+        import torch
+
+        if self.n is not None:
+            self._before = torch.get_num_threads()
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc) -> None:
+        import torch
+
+        if self._before is not None:
+            torch.set_num_threads(self._before)
 
 
 def _config_json(config: AnnotateConfig) -> dict:

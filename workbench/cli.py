@@ -70,6 +70,8 @@ def annotate_cmd(
     end: Optional[float] = typer.Option(None, "--end", help="Seconds after the log start."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                          help="torch threads (default: all cores but one)."),
     no_ego_motion: bool = typer.Option(False, "--no-ego-motion",
                                        help="Annotate a log without poses (identity warps)."),
     no_untwist: bool = typer.Option(False, "--no-untwist", help="Do not de-skew sweeps."),
@@ -81,7 +83,7 @@ def annotate_cmd(
 
     Exit code 0 when the whole log was read, 3 when it was damaged (annotated as far as it
     could be read; the summary says what was lost), 2 on an error."""
-    from workbench.annotate import AnnotateConfig, annotate_log
+    from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
     from workbench.outputs import Encoding
     from workbench.progress import annotate_progress, print_annotate_summary
 
@@ -91,7 +93,8 @@ def annotate_cmd(
         raise typer.BadParameter(f"--encoding must be foxglove or ros2, got {encoding!r}")
     config = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, start_s=start,
                             end_s=end, untwist=not no_untwist, no_ego_motion=no_ego_motion,
-                            encoding=enc, device=device)
+                            encoding=enc, device=device,
+                            torch_threads=threads or default_torch_threads())
     with annotate_progress(enabled=not quiet and not json_summary) as progress:
         summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
                                rrd_path=rrd, progress=progress)

@@ -37,6 +37,7 @@ __all__ = [
     "ObjectConfig",
     "extract_objects",
     "min_area_rect",
+    "point_cell_index",
     "points_in_box",
 ]
 
@@ -89,29 +90,51 @@ def min_area_rect(xy: np.ndarray, min_side_m: float = 0.0) -> tuple[np.ndarray, 
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] == 0:
         raise ValueError(f"expected (N>=1, 2) points, got shape {xy.shape}")
-    hull = _hull(xy)
-    if hull.shape[0] == 1:
-        dirs = np.array([[1.0, 0.0]])
-    else:
-        edges = np.roll(hull, -1, axis=0) - hull  # (E, 2)
-        norm = np.linalg.norm(edges, axis=1)
-        dirs = edges[norm > 0] / norm[norm > 0, None]  # (E, 2) unit edge directions
-    normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)  # (E, 2)
-    pu = dirs @ hull.T  # (E, K) coordinate along each edge
-    pn = normals @ hull.T  # (E, K) coordinate across it
-    ext_u = pu.max(1) - pu.min(1)
-    ext_n = pn.max(1) - pn.min(1)
-    # Ties (e.g. a square's four edges) go to the first edge, deterministic.
-    best = int(np.argmin(ext_u * ext_n + 1e-12 * np.arange(len(ext_u))))
-    u, n = dirs[best], normals[best]
-    mid_u = 0.5 * (pu[best].max() + pu[best].min())
-    mid_n = 0.5 * (pn[best].max() + pn[best].min())
-    centre = mid_u * u + mid_n * n
-    length, width, axis = ext_u[best], ext_n[best], u
-    if width > length:
-        length, width, axis = width, length, n
-    yaw = _wrap_half(float(np.arctan2(axis[1], axis[0])))
-    size = np.maximum(np.array([length, width]), min_side_m)
+    centre, size, yaw = _min_area_rects([_hull(xy)])
+    return centre[0], np.maximum(size[0], min_side_m), float(yaw[0])
+
+
+def _min_area_rects(hulls: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`min_area_rect` of B convex hulls ((K_b, 2) vertices in order) at once: (B, 2) centres,
+    (B, 2) (length, width), (B,) yaw. Every hull edge e is tried against every vertex of its own
+    hull, as (edge, vertex) pairs grouped by edge; ties go to a hull's first edge."""
+    B = len(hulls)
+    k = np.array([len(h) for h in hulls])  # (B,) vertices per hull
+    pts = np.concatenate(hulls)  # (V, 2)
+    first = np.cumsum(k) - k  # (B,) each hull's first vertex
+    hull_of = np.repeat(np.arange(B), k)  # (V,)
+    nxt = np.arange(len(pts)) + 1
+    nxt[first + k - 1] = first  # the closing edge: np.roll within each hull
+    edges = pts[nxt] - pts  # (V, 2)
+    norm = np.sqrt((edges * edges).sum(axis=1))
+    keep = norm > 0
+    single = np.flatnonzero(k == 1)  # a one-point hull has no edge: try the x axis
+    e_hull = np.concatenate([hull_of[keep], single])  # (E,)
+    e_dir = np.concatenate([edges[keep] / norm[keep, None], np.tile([1.0, 0.0], (len(single), 1))])
+    order = np.argsort(e_hull, kind="stable")  # edges grouped by hull, in hull order
+    e_hull, e_dir = e_hull[order], e_dir[order]  # (E,), (E, 2) unit edge directions
+    e_nrm = np.stack([-e_dir[:, 1], e_dir[:, 0]], axis=1)  # (E, 2)
+    reps = k[e_hull]  # (E,) vertices each edge is tested against
+    start = np.cumsum(reps) - reps  # (E,) each edge's first pair
+    pair_e = np.repeat(np.arange(len(e_hull)), reps)  # (P,)
+    pair_v = np.repeat(first[e_hull] - start, reps) + np.arange(reps.sum())  # (P,)
+    px, py = pts[pair_v, 0], pts[pair_v, 1]
+    pu = e_dir[pair_e, 0] * px + e_dir[pair_e, 1] * py  # coordinate along the edge
+    pn = e_nrm[pair_e, 0] * px + e_nrm[pair_e, 1] * py  # coordinate across it
+    u_lo, u_hi = np.minimum.reduceat(pu, start), np.maximum.reduceat(pu, start)
+    n_lo, n_hi = np.minimum.reduceat(pn, start), np.maximum.reduceat(pn, start)
+    ext_u, ext_n = u_hi - u_lo, n_hi - n_lo
+    first_edge = np.searchsorted(e_hull, np.arange(B))  # (B,)
+    area = ext_u * ext_n + 1e-12 * (np.arange(len(e_hull)) - first_edge[e_hull])
+    ranked = np.lexsort((area, e_hull))  # by hull, then area (stable)
+    best = ranked[np.searchsorted(e_hull[ranked], np.arange(B))]  # (B,) least area per hull
+    u, n = e_dir[best], e_nrm[best]
+    centre = (0.5 * (u_hi[best] + u_lo[best]))[:, None] * u + (0.5 * (n_hi[best] + n_lo[best]))[:, None] * n
+    length, width = ext_u[best], ext_n[best]
+    swap = width > length
+    axis = np.where(swap[:, None], n, u)
+    size = np.stack([np.where(swap, width, length), np.where(swap, length, width)], axis=1)
+    yaw = (np.arctan2(axis[:, 1], axis[:, 0]) + np.pi / 2) % np.pi - np.pi / 2  # axis: mod pi
     return centre, size, yaw
 
 
@@ -124,17 +147,29 @@ def points_in_box(xy: np.ndarray, centre: np.ndarray, size_lw: np.ndarray, yaw: 
     return (np.abs(along) <= 0.5 * size_lw[0]) & (np.abs(across) <= 0.5 * size_lw[1])
 
 
+def point_cell_index(grid: GridConfig, xyz: np.ndarray) -> np.ndarray:
+    """(N, >=2) points -> (N,) int64 flat cell index `row * W + col` (`workbench.grid`'s
+    `metric_to_cell`), -1 for points outside the grid's extent (z is not looked at)."""
+    ij = metric_to_cell(grid, np.asarray(xyz)[:, :2])
+    flat = ij[:, 0] * grid.W + ij[:, 1]
+    flat[ij[:, 0] < 0] = -1
+    return flat
+
+
 def extract_objects(
     velocity: np.ndarray,
     dynamic_prob: np.ndarray,
     grid: GridConfig,
     xyz: np.ndarray | None,
     config: ObjectConfig = ObjectConfig(),
+    *,
+    point_cells: np.ndarray | None = None,
 ) -> list[MotionObject]:
     """Moving objects of one BEV frame, in the sensor frame of its sweep.
 
     `velocity` (2, H, W) m/s (vx, vy), masked by the segmentation (NaN cells are ignored);
-    `dynamic_prob` (H, W) in [0, 1]; `xyz` (N, 3) the sweep's points (for box heights) or None.
+    `dynamic_prob` (H, W) in [0, 1]; `xyz` (N, 3) the sweep's points (for box heights) or None;
+    `point_cells` (N,) `point_cell_index(grid, xyz)` when the caller has it already.
     Returns one `MotionObject` per cluster, ordered by decreasing size (cells), `track_id` -1.
     """
     H, W = grid.shape
@@ -146,6 +181,9 @@ def extract_objects(
         raise ConfigError(f"dynamic_prob must be ({H}, {W}) for this grid, got {dynamic_prob.shape}")
     if xyz is not None and (np.ndim(xyz) != 2 or np.shape(xyz)[1] < 3):
         raise ConfigError(f"xyz must be (N, 3) points, got shape {np.shape(xyz)}")
+    if point_cells is not None and (xyz is None or np.shape(point_cells) != (len(xyz),)):
+        raise ConfigError(f"point_cells must be ({'N' if xyz is None else len(xyz)},) cell "
+                          f"indices of xyz, got shape {np.shape(point_cells)}")
 
     dynamic = (dynamic_prob >= config.seg_threshold) & np.isfinite(velocity).all(axis=0)
     rows, cols = np.nonzero(dynamic)
@@ -159,35 +197,43 @@ def extract_objects(
     keep = labels >= 0
     if not keep.any():
         return []
-    ids, counts = np.unique(labels[keep], return_counts=True)
-    order = np.argsort(-counts, kind="stable")
+    _, inverse, counts = np.unique(labels[keep], return_inverse=True, return_counts=True)
+    # Each cluster's cells as one slice of a single sort, in cell order (no mask per cluster).
+    members = np.flatnonzero(keep)[np.argsort(inverse, kind="stable")]
+    starts = np.concatenate([[0], np.cumsum(counts)])
 
-    boxes = []  # (centre (2,), (length, width), yaw, mean velocity (2,), cells)
-    for label, count in zip(ids[order], counts[order]):
+    kept = []  # (mean velocity (2,), cell count) of the clusters that become objects
+    hulls = []
+    for c in np.argsort(-counts, kind="stable"):  # largest first
+        count = int(counts[c])
         if count < config.min_cells:
+            break  # the rest are smaller still
+        cells = members[starts[c]:starts[c + 1]]
+        v_mean = vel[cells].mean(axis=0)
+        if float(np.hypot(*v_mean)) < config.min_speed_mps:
             continue
-        members = labels == label
-        v_mean = vel[members].mean(axis=0)
-        speed = float(np.hypot(*v_mean))
-        if speed < config.min_speed_mps:
-            continue
-        centre, size_lw, yaw = _cluster_box(xy[members], grid.cell_m)
-        if speed > 0 and np.cos(yaw) * v_mean[0] + np.sin(yaw) * v_mean[1] < 0:
-            yaw = _wrap(yaw + np.pi)
-        boxes.append((centre, size_lw, yaw, v_mean, int(count)))
+        kept.append((v_mean, count))
+        hulls.append(_hull(xy[cells]))
+    if not kept:
+        return []
+    # The rectangle through the cell centres is one cell short of the cells' footprint (half a
+    # cell at each end), so both sides grow by one cell; a single cell becomes a cell-sized box.
+    centres, sizes, yaws = _min_area_rects(hulls)
+    sizes = sizes + grid.cell_m
+    v = np.array([v_mean for v_mean, _ in kept])  # (B, 2)
+    backwards = np.cos(yaws) * v[:, 0] + np.sin(yaws) * v[:, 1] < 0  # yaw follows the velocity
+    yaws = np.where(backwards, (yaws + 2 * np.pi) % (2 * np.pi) - np.pi, yaws)  # + pi, in [-pi, pi)
+    boxes = [(centres[b], sizes[b], float(yaws[b]), v_mean, count)
+             for b, (v_mean, count) in enumerate(kept)]
 
-    points = _points_near_boxes(grid, xyz, boxes)
-    objects = []
-    for centre, size_lw, yaw, v_mean, count in boxes:
-        bottom, top = _height(points, centre, size_lw, yaw, config)
-        objects.append(MotionObject(
-            center_m=np.array([centre[0], centre[1], 0.5 * (bottom + top)]),
-            size_m=np.array([size_lw[0], size_lw[1], top - bottom]),
-            yaw_rad=yaw,
-            velocity_mps=v_mean,
-            num_cells=count,
-        ))
-    return objects
+    bottom, top = _heights(grid, xyz, point_cells, boxes, config)
+    return [MotionObject(
+        center_m=np.array([centre[0], centre[1], 0.5 * (b + t)]),
+        size_m=np.array([size_lw[0], size_lw[1], t - b]),
+        yaw_rad=yaw,
+        velocity_mps=v_mean,
+        num_cells=count,
+    ) for (centre, size_lw, yaw, v_mean, count), b, t in zip(boxes, bottom.tolist(), top.tolist())]
 
 
 @functools.lru_cache(maxsize=4)
@@ -198,44 +244,63 @@ def _cell_centers(grid: GridConfig) -> np.ndarray:
     return centers
 
 
-def _cluster_box(xy: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray, float]:
-    # The rectangle through the cell centres is one cell short of the cells' footprint (half a
-    # cell at each end), so grow both sides by one cell; a single cell becomes a cell-sized box.
-    centre, size_lw, yaw = min_area_rect(xy)
-    return centre, size_lw + cell_m, yaw
+def _heights(grid: GridConfig, xyz: np.ndarray | None, cells: np.ndarray | None, boxes: list,
+             config: ObjectConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) bottom and top z of each box: the lowest and highest point inside it that the model
+    saw (inside the grid's extent and z range), the defaults for a box without such points.
 
-
-def _height(points: np.ndarray | None, centre: np.ndarray, size_lw: np.ndarray, yaw: float,
-            config: ObjectConfig) -> tuple[float, float]:
-    if points is not None and len(points):
-        z = points[points_in_box(points[:, :2], centre, size_lw, yaw), 2]
-        if z.size:
-            bottom, top = float(z.min()), float(z.max())
-            return bottom, max(top, bottom + config.min_height_m)
-    return config.default_bottom_z_m, config.default_bottom_z_m + config.default_height_m
-
-
-def _points_near_boxes(grid: GridConfig, xyz: np.ndarray | None, boxes: list) -> np.ndarray | None:
-    """(K, 3) float64 points in cells under the boxes' bounding rectangles, within the grid's z range.
-
-    Only points the model saw count (inside the grid's extent and z range). Bucketing the points
-    by cell first keeps the exact rotated-box tests to a few thousand candidates.
+    Vectorised over boxes: each box tests only the points in the cells under its bounding
+    rectangle (found by binary search in the points sorted by cell, one search per cell row),
+    so the exact rotated-box test sees a few thousand (point, box) pairs.
     """
-    if xyz is None or not boxes:
-        return None
+    B, W = len(boxes), grid.W
+    bottom = np.full(B, config.default_bottom_z_m)
+    top = np.full(B, config.default_bottom_z_m + config.default_height_m)
+    if xyz is None:
+        return bottom, top
     xyz = np.asarray(xyz)[:, :3]
-    near = np.zeros(grid.shape, bool)
-    for centre, size_lw, yaw, *_ in boxes:
-        c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
-        half = 0.5 * np.array([c * size_lw[0] + s * size_lw[1], s * size_lw[0] + c * size_lw[1]])
-        (i0, j0), (i1, j1) = _cell_index(grid, np.stack([centre - half, centre + half]))
-        near[i0:i1 + 1, j0:j1 + 1] = True
-    ij = metric_to_cell(grid, xyz[:, :2])
-    inside = ij[:, 0] >= 0
-    inside &= (xyz[:, 2] >= grid.z_min_m) & (xyz[:, 2] < grid.z_max_m)
-    idx = np.flatnonzero(inside)
-    idx = idx[near[ij[idx, 0], ij[idx, 1]]]
-    return xyz[idx].astype(np.float64)
+    cells = point_cell_index(grid, xyz) if cells is None else cells
+    centre = np.array([b[0] for b in boxes])  # (B, 2)
+    size = np.array([b[1] for b in boxes])  # (B, 2) length, width
+    yaw = np.array([b[2] for b in boxes])
+    c, s = np.cos(yaw), np.sin(yaw)
+    ac, as_ = np.abs(c), np.abs(s)
+    half = 0.5 * np.stack([ac * size[:, 0] + as_ * size[:, 1], as_ * size[:, 0] + ac * size[:, 1]], 1)
+    lo, hi = _cell_index(grid, centre - half), _cell_index(grid, centre + half)  # (B, 2) row, col
+
+    rows = hi[:, 0] - lo[:, 0] + 1  # (B,) cell rows under each rectangle
+    seg_box = np.repeat(np.arange(B), rows)  # (S,) one segment per (box, row)
+    seg_row = lo[seg_box, 0] + np.arange(len(seg_box)) - np.repeat(np.cumsum(rows) - rows, rows)
+    seg_lo = seg_row * W + lo[seg_box, 1]  # flat cell range [seg_lo, seg_hi) of the segment
+    seg_hi = seg_row * W + hi[seg_box, 1] + 1
+    cover = np.zeros(grid.H * W + 1, np.int32)  # +1 where a segment starts, -1 past its end
+    np.add.at(cover, seg_lo, 1)
+    np.add.at(cover, seg_hi, -1)
+    near = np.cumsum(cover[:-1]) > 0  # (H * W,) cells under any rectangle: a cheap first cut
+    cand = np.flatnonzero(near.take(np.maximum(cells, 0)) & (cells >= 0))
+    z = xyz[cand, 2]
+    cand = cand[(z >= grid.z_min_m) & (z < grid.z_max_m)]
+    if not len(cand):
+        return bottom, top
+    cand = cand[np.argsort(cells[cand], kind="stable")]
+    sorted_cells = cells[cand]
+    a, e = np.searchsorted(sorted_cells, seg_lo), np.searchsorted(sorted_cells, seg_hi)
+    n = e - a  # (S,) candidates per segment
+    pair_box = np.repeat(seg_box, n)  # (P,) grouped by box
+    pair_pt = cand[np.repeat(a - (np.cumsum(n) - n), n) + np.arange(n.sum())]
+    pts = xyz[pair_pt].astype(np.float64)  # (P, 3)
+    dx, dy = pts[:, 0] - centre[pair_box, 0], pts[:, 1] - centre[pair_box, 1]
+    along = dx * c[pair_box] + dy * s[pair_box]  # box-frame coordinates: R(yaw)^T d
+    across = -dx * s[pair_box] + dy * c[pair_box]
+    inside = ((np.abs(along) <= 0.5 * size[pair_box, 0])
+              & (np.abs(across) <= 0.5 * size[pair_box, 1]))
+    low, high = np.full(B, np.inf), np.full(B, -np.inf)
+    np.minimum.at(low, pair_box[inside], pts[inside, 2])
+    np.maximum.at(high, pair_box[inside], pts[inside, 2])
+    found = np.isfinite(low)
+    bottom[found] = low[found]
+    top[found] = np.maximum(high[found], low[found] + config.min_height_m)
+    return bottom, top
 
 
 def _cell_index(grid: GridConfig, xy: np.ndarray) -> np.ndarray:
@@ -248,7 +313,9 @@ def _cell_index(grid: GridConfig, xy: np.ndarray) -> np.ndarray:
 
 def _hull(xy: np.ndarray) -> np.ndarray:
     """(K, 2) convex-hull vertices in order; collinear input gives its two extreme points."""
-    unique = np.unique(xy, axis=0)
+    # = np.unique(xy, axis=0) (rows sorted by x then y, no repeats), ~10x cheaper for a few cells.
+    xy = xy[np.lexsort((xy[:, 1], xy[:, 0]))]
+    unique = xy[np.r_[True, (xy[1:] != xy[:-1]).any(axis=1)]]
     if unique.shape[0] == 1:
         return unique
     if unique.shape[0] >= 3:
@@ -260,13 +327,3 @@ def _hull(xy: np.ndarray) -> np.ndarray:
     axis = np.linalg.svd(centred, full_matrices=False)[2][0]
     t = centred @ axis
     return unique[[int(np.argmin(t)), int(np.argmax(t))]]
-
-
-def _wrap(angle: float) -> float:
-    """Angle in [-pi, pi)."""
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
-
-
-def _wrap_half(angle: float) -> float:
-    """Axis angle (defined modulo pi) in [-pi/2, pi/2)."""
-    return float((angle + np.pi / 2) % np.pi - np.pi / 2)

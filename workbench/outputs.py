@@ -89,16 +89,38 @@ _F32 = PackedElementField.FLOAT32
 _U8 = PackedElementField.UINT8
 
 
-def _grid_msg(frame: MotionFrame, names: list[str], layers: np.ndarray) -> Grid:
-    """layers (K, H, W) float32 -> foxglove.Grid with K float32 fields, interleaved per cell."""
-    K, H, W = layers.shape
-    g = frame.grid
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _with_data(msg, data: np.ndarray) -> tuple:
+    """`msg` serialised with its bytes field `data` set to the array's buffer, as message parts
+    for `LogWriter.write_raw` (the array is not copied here: it is copied once, into the chunk).
+    protobuf writes fields in field-number order and `data` is the highest-numbered field of
+    foxglove.Grid and foxglove.PointCloud, so the parts are exactly `SerializeToString()` of
+    the message with `data` set; length-delimited field: tag (number << 3 | 2), varint size."""
+    field = msg.DESCRIPTOR.fields_by_name["data"]
+    assert field.number == max(f.number for f in msg.DESCRIPTOR.fields) and not msg.data
+    data = np.ascontiguousarray(data)
+    if data.nbytes == 0:  # proto3 leaves an empty bytes field out
+        return (msg.SerializeToString(),)
+    return msg.SerializeToString(), _varint(field.number << 3 | 2) + _varint(data.nbytes), data
+
+
+def _grid_msg(frame: MotionFrame, names: list[str]) -> Grid:
+    """foxglove.Grid (without its data) of float32 fields `names`, interleaved per cell: the
+    data is an (H, W, K) <f4 array, row-major (`workbench.grid`'s own layout)."""
+    K, (H, W), g = len(names), frame.grid.shape, frame.grid
     msg = Grid(frame_id=frame.frame_id, column_count=W, row_stride=W * 4 * K, cell_stride=4 * K)
     _set_time(msg.timestamp, frame.t_ns)
     _set_pose(msg.pose, g.x_min_m, g.y_min_m, 0.0, 0.0)
     msg.cell_size.x = msg.cell_size.y = g.cell_m
     msg.fields.extend(_packed(n, 4 * k, _F32) for k, n in enumerate(names))
-    msg.data = np.ascontiguousarray(layers.transpose(1, 2, 0), dtype="<f4").tobytes()  # (H, W, K)
     return msg
 
 
@@ -133,20 +155,25 @@ class MotionChannelWriter:
     # -- foxglove ----------------------------------------------------------------------------
     def _write_foxglove(self, sweep: Sweep, frame: MotionFrame) -> None:
         t = frame.t_ns
-        speed = np.hypot(frame.velocity[0], frame.velocity[1])
-        vel = np.concatenate([frame.velocity, speed[None]], 0).astype(np.float32)
-        self.w.write_protobuf(self.topics.velocity_grid, _grid_msg(frame, ["vx", "vy", "speed"], vel), t)
-        self.w.write_protobuf(self.topics.dynamic_grid,
-                              _grid_msg(frame, ["p_dynamic"], frame.dynamic_prob[None].astype(np.float32)), t)
+        vx, vy = frame.velocity
+        cells = np.empty((*vx.shape, 3), "<f4")  # (H, W, 3): the grid's interleaved layout
+        cells[..., 0], cells[..., 1] = vx, vy
+        np.hypot(vx, vy, out=cells[..., 2])
+        self._write_large(self.topics.velocity_grid, _grid_msg(frame, ["vx", "vy", "speed"]),
+                          cells, t)
+        self._write_large(self.topics.dynamic_grid, _grid_msg(frame, ["p_dynamic"]),
+                          np.asarray(frame.dynamic_prob, "<f4"), t)
         rec = _point_records(sweep, frame)
-        cloud = PointCloud(frame_id=frame.frame_id, point_stride=rec.dtype.itemsize,
-                           data=rec.tobytes())
+        cloud = PointCloud(frame_id=frame.frame_id, point_stride=rec.dtype.itemsize)
         _set_time(cloud.timestamp, t)
         cloud.pose.orientation.w = 1.0
         cloud.fields.extend(_packed(n, rec.dtype.fields[n][1], _U8 if n == "dynamic" else _F32)
                             for n in rec.dtype.names)
-        self.w.write_protobuf(self.topics.points, cloud, t)
+        self._write_large(self.topics.points, cloud, rec, t)
         self.w.write_protobuf(self.topics.objects, self._scene(frame), t)
+
+    def _write_large(self, topic: str, msg, data: np.ndarray, t_ns: int) -> None:
+        self.w.write_raw(self.w.protobuf_channel(topic, type(msg)), _with_data(msg, data), t_ns)
 
     def _scene(self, frame: MotionFrame) -> SceneUpdate:
         up = SceneUpdate()
