@@ -34,8 +34,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mcap.reader import make_reader  # noqa: E402
 
 from readers import open_log  # noqa: E402
+from readers.framegraph import FrameGraph  # noqa: E402
 from readers.mcap_io import McapSource  # noqa: E402
 from readers.pointcloud2 import decode_pointcloud2  # noqa: E402
+from readers.poses import PoseMessageReader  # noqa: E402
 from readers.ros2_encode import pointcloud2, transform_stamped  # noqa: E402
 from readers.transforms import from_xyz_yaw  # noqa: E402
 from readers.writer import Compression, LogWriter  # noqa: E402
@@ -88,7 +90,14 @@ def time_readers(path: Path) -> tuple[float, float, int]:
 
 
 def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
-    """Median CPU ms per sweep of each stage, to see where the time goes."""
+    """Median CPU ms per sweep of each stage (all threads), to see where the time goes.
+
+    mcap / mcap+crc: the stock reader without / with CRC checks. McapSource: every message as
+    bytes, one thread. views: the cloud payloads as views (what the sweep reader asks for), one
+    thread. +decode: that and each cloud decoded into its points array. +tf: that and the
+    /tf messages decoded and added to a FrameGraph. sweeps(no pose) / sweeps: `open_log` with
+    its read-ahead thread, without poses / as timed above.
+    """
     def cpu_ms(fn) -> float:
         times = []
         for _ in range(repeat):
@@ -97,18 +106,32 @@ def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
             times.append(time.process_time() - c)
         return statistics.median(times) / n_sweeps * 1e3
 
-    def decode_all():
-        for _, channel, message in McapSource(path).iter_messages(["/lidar"]):
-            decode_pointcloud2(message.data)  # dropped at once, as a consumer of sweeps does
+    def views(decode: bool = False, tf: bool = False):
+        reader, graph = PoseMessageReader(), FrameGraph()
+        for schema, channel, message in McapSource(path).iter_messages(view_topics=["/lidar"]):
+            if channel.topic == "/lidar":
+                if decode:  # dropped at once, as a consumer of sweeps does
+                    decode_pointcloud2(message.data)
+            elif tf:
+                reader.add(graph, schema, channel, message)
 
     parts = {
         "mcap": lambda: time_baseline(path), "mcap+crc": lambda: time_baseline(path, True),
         "McapSource": lambda: sum(1 for _ in McapSource(path).iter_messages()),
-        "McapSource+decode": decode_all,
+        "views": views, "+decode": lambda: views(True), "+tf": lambda: views(True, True),
         "sweeps(no pose)": lambda: sum(1 for _ in open_log(path, pose_source="none").sweeps()),
         "sweeps": lambda: sum(1 for _ in open_log(path).sweeps()),
     }
     return "  ".join(f"{k} {cpu_ms(fn):.2f}" for k, fn in parts.items())
+
+
+def _cpu_pressure() -> str:
+    """Linux PSI: the share of time runnable tasks waited for a CPU (other jobs on the box)."""
+    try:
+        some = Path("/proc/pressure/cpu").read_text().split("\n")[0].split()
+        return f", CPU pressure {some[1].split('=')[1]}% (avg10: tasks waiting for a core)"
+    except (OSError, IndexError):
+        return ""
 
 
 def main() -> None:
@@ -117,11 +140,10 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=120_000)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--breakdown", action="store_true",
-                    help="also print CPU ms/sweep of mcap, mcap with CRCs, McapSource, decode, "
-                         "sweeps without and with poses")
+                    help="also print CPU ms/sweep of each stage (see `breakdown`)")
     args = ap.parse_args()
     print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), median of {args.repeat}; "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs{_cpu_pressure()}")
     print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "
           f"{'ratio':>6} {'cpu ratio':>10} {'vs mcap+crc':>12}")
     with tempfile.TemporaryDirectory() as d:
@@ -145,7 +167,8 @@ def main() -> None:
                   f"{wall:6.2f} {cpu:10.2f} {vs_crc:12.2f}")
             if args.breakdown:
                 print(f"{'':>11} CPU ms/sweep: {breakdown(path, args.sweeps, args.repeat)}")
-    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}{_cpu_pressure()}")
+
 
 
 if __name__ == "__main__":

@@ -2,12 +2,22 @@
 decompressed and CRC-checked, their messages yielded in log-time order.
 
 It stands in for the stock `SeekingReader.iter_messages()` with `validate_crcs=True` under
-`McapSource`, with the same order and filters, because that one is slow in two ways:
+`McapSource`, with the same order and filters, because that one is slow in three ways:
 - it checks CRCs with zlib (2-5 GB/s here); this path uses `_mcap_scan.crc32` (ISA-L, ~13 GB/s).
   With zlib, checking an uncompressed chunk took longer than reading it;
+- it decompresses each chunk into fresh memory (`lz4.frame.decompress` twice over: a buffer, then
+  a copy); here chunks are decompressed into reused buffers (`readers._chunk_memory`: fresh
+  multi-MB buffers cost a page fault per 4 KiB, as much as the decompression itself);
 - it copies each payload twice after reading it (chunk data, then the message). Here an
   uncompressed chunk is read record by record, so a payload goes from the file straight into its
   own `bytes`; a compressed chunk's payloads are one copy out of the decompressed buffer.
+
+Views (`views`: channel ids whose payloads may stay where they lie; the sweep reader asks this
+for its cloud topic, whose payloads are large and read once): such a payload is a read-only
+`memoryview`, equal to the bytes, into the decompressed chunk (a pooled buffer, reused only once
+no view of it lives) or, for an uncompressed chunk, into a read-only map of the file, so the
+page cache is not copied at all (`readers._chunk_memory.FileMap`, with its caveat). With views,
+compressed data is also decompressed straight from the map.
 
 Order (the stock reader's, and the recovery path's): (log_time, chunk offset, place in chunk),
 with a heap over chunks and their messages, so memory holds only the chunks that overlap in time.
@@ -21,17 +31,20 @@ from __future__ import annotations
 import heapq
 from typing import IO, Iterable, Iterator
 
-import lz4.frame
 import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, ChunkIndex, Message, Schema
 
+from readers._chunk_memory import BufferPool, DecompressError, FileMap, decompress_into
 from readers._mcap_scan import MESSAGE_HEADER, RECORD_HEADER, crc32, parse_chunk_header
+from readers._prefetch import prefetch
 
 __all__: list[str] = []  # private to readers.mcap_io
 
 _MSG_HEAD = 9 + MESSAGE_HEADER.size  # record header + channel_id, sequence, log_time, publish_time
+_NO_VIEWS: frozenset[int] = frozenset()
+_READ_AHEAD_CHUNKS = 2  # chunks read ahead of the merge (each up to the writer's chunk size)
 
 
 class ChunkError(McapError):
@@ -56,82 +69,119 @@ def select_chunks(chunk_indexes: Iterable[ChunkIndex], channel_ids: set[int] | N
 def iter_indexed(
     f: IO[bytes], chunk_indexes: list[ChunkIndex], schemas: dict[int, Schema],
     channels: dict[int, Channel], topics: Iterable[str] | None, start_ns: int | None,
-    end_ns: int | None,
+    end_ns: int | None, views: frozenset[int] = _NO_VIEWS, read_ahead: bool = False,
 ) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """(schema, channel, message) in log-time order, [start_ns, end_ns), from the summary's
-    channels and schemas (those inside chunks are ignored, as the stock reader does)."""
+    channels and schemas (those inside chunks are ignored, as the stock reader does).
+    Payloads on the channel ids in `views` may be read-only memoryviews (module docstring).
+
+    With `read_ahead`, chunks are read, decompressed and CRC-checked in a thread, a few ahead
+    of the merge (which stays here): whole chunks cross between the threads, not messages,
+    so the two meet a few times per chunk and the thread's work is long calls that release
+    the GIL. A chunk's failure is raised here, where its messages would have come.
+    """
     wanted = None if topics is None else \
         {cid for cid, ch in channels.items() if ch.topic in frozenset(topics)}
-    heap: list = [(ci.message_start_time, ci.chunk_start_offset, -1, ci)
-                  for ci in select_chunks(chunk_indexes, wanted, start_ns, end_ns)]
+    # The heap pops chunk entries in (start time, offset) order: the order they are read in.
+    chunks = sorted(select_chunks(chunk_indexes, wanted, start_ns, end_ns),
+                    key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
+    heap: list = [(ci.message_start_time, ci.chunk_start_offset, -1, ci) for ci in chunks]
     heapq.heapify(heap)
-    zstd = zstandard.ZstdDecompressor()
-    while heap:
-        _, offset, k, item = heapq.heappop(heap)
-        if k >= 0:
-            yield item
-            continue
-        for k, msg in enumerate(read_chunk_messages(f, item, zstd)):
-            if (wanted is not None and msg.channel_id not in wanted) or \
-                    (start_ns is not None and msg.log_time < start_ns) or \
-                    (end_ns is not None and msg.log_time >= end_ns):
-                continue
-            channel = channels.get(msg.channel_id)
-            if channel is None:
-                raise ChunkError(f"chunk at byte {offset}: a message on channel "
-                                 f"{msg.channel_id}, which the summary does not define")
-            schema = schemas.get(channel.schema_id) if channel.schema_id != 0 else None
-            heapq.heappush(heap, (msg.log_time, offset, k, (schema, channel, msg)))
-
-
-def read_chunk_messages(f: IO[bytes], ci: ChunkIndex,
-                        zstd: zstandard.ZstdDecompressor) -> list[Message]:
-    """The messages of one chunk, in file order, after its CRC has been checked."""
-    where = f"chunk at byte {ci.chunk_start_offset}"
-    head_size = 9 + 32 + len(ci.compression.encode()) + 8
-    f.seek(ci.chunk_start_offset)
-    head = f.read(head_size)
-    hdr = parse_chunk_header(memoryview(head)[9:])
-    opcode, length = RECORD_HEADER.unpack_from(head) if len(head) >= 9 else (None, None)
-    if hdr is None or opcode != Opcode.CHUNK or length != ci.chunk_length - 9 or \
-            (hdr.compression, hdr.data_length, hdr.uncompressed_size) != \
-            (ci.compression, ci.compressed_size, ci.uncompressed_size):
-        raise ChunkError(f"{where}: its header disagrees with its chunk index")
-    if hdr.compression == "":
-        messages, crc = _read_plain(f, hdr.data_length, where)
-    else:
-        data = f.read(hdr.data_length)
-        if len(data) != hdr.data_length:
-            raise ChunkError(f"{where}: the file ends inside its data")
-        content = _decompress(hdr.compression, data, hdr.uncompressed_size, zstd, where)
-        crc = crc32(content) if hdr.uncompressed_crc != 0 else 0
-        messages = _parse_messages(content, where)
-    if hdr.uncompressed_crc != 0 and crc != hdr.uncompressed_crc:
-        raise ChunkError(f"{where}: CRC mismatch (stored {hdr.uncompressed_crc:#010x}, "
-                         f"computed {crc:#010x})")
-    return messages
-
-
-def _decompress(compression: str, data: bytes, size: int, zstd, where: str) -> bytes:
-    # Both decompressors release the GIL, so this overlaps with the caller's decoding when the
-    # iteration runs in a prefetch thread.
+    reader = ChunkReader(f, views)
+    loaded = (reader.messages(ci) for ci in chunks)
+    if read_ahead:
+        loaded = prefetch(loaded, depth=_READ_AHEAD_CHUNKS)
     try:
-        if compression == "zstd":
-            content = zstd.decompress(data, max_output_size=size)
-        elif compression == "lz4":
-            content = lz4.frame.decompress(data)
+        while heap:
+            _, offset, k, item = heapq.heappop(heap)
+            if k >= 0:
+                yield item
+                continue
+            for k, msg in enumerate(next(loaded)):
+                if (wanted is not None and msg.channel_id not in wanted) or \
+                        (start_ns is not None and msg.log_time < start_ns) or \
+                        (end_ns is not None and msg.log_time >= end_ns):
+                    continue
+                channel = channels.get(msg.channel_id)
+                if channel is None:
+                    raise ChunkError(f"chunk at byte {offset}: a message on channel "
+                                     f"{msg.channel_id}, which the summary does not define")
+                schema = schemas.get(channel.schema_id) if channel.schema_id != 0 else None
+                heapq.heappush(heap, (msg.log_time, offset, k, (schema, channel, msg)))
+    finally:
+        loaded.close()
+
+
+class ChunkReader:
+    """Reads the chunks of one open file, each after checking its CRC (`messages`)."""
+
+    def __init__(self, f: IO[bytes], views: frozenset[int] = _NO_VIEWS) -> None:
+        self._f = f
+        self._views = views
+        self._zstd = zstandard.ZstdDecompressor()
+        self._map = FileMap.open(f) if views else None
+        self._pool = BufferPool()
+        self._input = bytearray()  # compressed data (unmapped), reused: dead once inflated
+
+    def messages(self, ci: ChunkIndex) -> list[Message]:
+        """The messages of one chunk, in file order, after its CRC has been checked."""
+        f = self._f
+        where = f"chunk at byte {ci.chunk_start_offset}"
+        head_size = 9 + 32 + len(ci.compression.encode()) + 8
+        head = self._map.view(ci.chunk_start_offset, head_size) if self._map is not None else None
+        if head is None:
+            f.seek(ci.chunk_start_offset)
+            head = f.read(head_size)
         else:
-            raise ChunkError(f"{where}: unsupported compression {compression!r}")
-    except (zstandard.ZstdError, RuntimeError, ValueError) as exc:
-        raise ChunkError(f"{where}: {compression} data does not decompress: {exc}") from None
-    if len(content) != size:
-        raise ChunkError(f"{where}: {compression} data gives {len(content)} bytes, its header "
-                         f"says {size}")
-    return content
+            head = bytes(head)
+        hdr = parse_chunk_header(memoryview(head)[9:])
+        opcode, length = RECORD_HEADER.unpack_from(head) if len(head) >= 9 else (None, None)
+        if hdr is None or opcode != Opcode.CHUNK or length != ci.chunk_length - 9 or \
+                (hdr.compression, hdr.data_length, hdr.uncompressed_size) != \
+                (ci.compression, ci.compressed_size, ci.uncompressed_size):
+            raise ChunkError(f"{where}: its header disagrees with its chunk index")
+        start, size = ci.chunk_start_offset + head_size, hdr.data_length
+        if hdr.compression == "":
+            if not self._views:
+                messages, crc = _read_plain(f, size, where)
+                self._check_crc(hdr.uncompressed_crc, crc, where)
+                return messages
+            mapped = self._map.view(start, size) if self._map is not None else None
+            content = mapped if mapped is not None else \
+                self._read(self._pool.take(size), start, where)
+        else:
+            data = self._map.view(start, size) if self._map is not None else None
+            if data is None:
+                if len(self._input) < size:
+                    self._input = bytearray(size)
+                data = self._read(memoryview(self._input)[:size], start, where)
+            content = self._pool.take(hdr.uncompressed_size)
+            try:
+                decompress_into(hdr.compression, data, content, self._zstd)
+            except DecompressError as exc:
+                raise ChunkError(f"{where}: {exc}") from None
+        if hdr.uncompressed_crc != 0:
+            self._check_crc(hdr.uncompressed_crc, crc32(content), where)
+        return _parse_messages(content, where, self._views)
+
+    def _read(self, into, offset: int, where: str):
+        """Fill `into` (a writable buffer) from the file at `offset`; returns it."""
+        self._f.seek(offset)
+        if self._f.readinto(into) != len(into):
+            raise ChunkError(f"{where}: the file ends inside its data")
+        return into
+
+    @staticmethod
+    def _check_crc(stored: int, crc: int, where: str) -> None:
+        if stored != 0 and crc != stored:
+            raise ChunkError(f"{where}: CRC mismatch (stored {stored:#010x}, computed "
+                             f"{crc:#010x})")
 
 
-def _parse_messages(content: bytes, where: str) -> list[Message]:
-    view, pos, n = memoryview(content), 0, len(content)
+def _parse_messages(content, where: str, views: frozenset[int] = _NO_VIEWS) -> list[Message]:
+    """Messages of a chunk's records; payloads on `views` channels stay read-only views."""
+    view = memoryview(content).toreadonly()
+    pos, n = 0, len(view)
     out = []
     while pos < n:
         if pos + 9 > n:
@@ -143,7 +193,11 @@ def _parse_messages(content: bytes, where: str) -> list[Message]:
                              f"{n} bytes")
         if opcode == Opcode.MESSAGE:
             _check_message_length(length, where)
-            out.append(_message(view[pos:pos + _MSG_HEAD], view[pos + _MSG_HEAD:end]))
+            channel_id, sequence, log_time, publish_time = MESSAGE_HEADER.unpack_from(view, pos + 9)
+            data = view[pos + _MSG_HEAD:end]
+            out.append(Message(channel_id=channel_id, log_time=log_time,
+                               data=data if channel_id in views else bytes(data),
+                               publish_time=publish_time, sequence=sequence))
         pos = end
     return out
 

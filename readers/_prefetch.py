@@ -2,21 +2,21 @@
 
 Reading a log is file I/O, decompression and CRC checks (C code that releases the GIL); turning
 a cloud into points is numpy copies (which release it too). Running the first in a thread while
-the caller does the second overlaps them. `fn` moves more per-item work into the thread (the
-log reader decodes its pose messages there, to balance the two threads). The queue is bounded
-(`depth` items), so memory stays flat; closing the generator stops the thread.
+the caller does the second overlaps them. The thread should hand over few, large items (whole
+chunks: `readers._mcap_indexed`) and do little Python per item: every time both threads want
+the GIL, one of them waits, and on this VM a wake-up costs tens of microseconds. The queue is
+bounded (`depth` items), so memory stays flat; closing the generator stops the thread.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
-from typing import Callable, Iterator, TypeVar
+from typing import Iterator, TypeVar
 
 __all__ = ["prefetch"]
 
 T = TypeVar("T")
-U = TypeVar("U")
 _END = object()
 
 
@@ -25,11 +25,9 @@ class _Raised:
         self.exc = exc
 
 
-def prefetch(it: Iterator[T], depth: int = 4, fn: Callable[[T], U] | None = None
-             ) -> Iterator[T] | Iterator[U]:
-    """Yield the items of `it` (or `fn(item)` for each, computed in the thread), produced
-    `depth` ahead in a daemon thread; exceptions (of `it` or `fn`) are re-raised here, in order.
-    """
+def prefetch(it: Iterator[T], depth: int = 4) -> Iterator[T]:
+    """Yield the items of `it`, produced `depth` ahead in a daemon thread; an exception of `it`
+    is re-raised here, after the items before it."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
@@ -45,7 +43,7 @@ def prefetch(it: Iterator[T], depth: int = 4, fn: Callable[[T], U] | None = None
     def run() -> None:
         try:
             for item in it:
-                if not put(item if fn is None else fn(item)):
+                if not put(item):
                     return
             put(_END)
         except BaseException as e:  # handed to the consumer, which raises it

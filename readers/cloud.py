@@ -193,12 +193,11 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
                 if kind == "rel_s":
                     dst[part] *= np.float32(scale)
 
-    x, y, z = cols[0], cols[1], cols[2]
     with np.errstate(over="ignore", invalid="ignore"):
-        r2 = x * x
-        r2 += y * y
-        r2 += z * z
-        valid = (r2 > 0) & (r2 < np.inf)  # NaN compares false: drops NaN, inf and (0, 0, 0)
+        s = np.abs(cols[0])
+        s += np.abs(cols[1])
+        s += np.abs(cols[2])
+        valid = (s > 0) & (s < np.inf)  # NaN compares false: drops NaN, inf and (0, 0, 0)
     dropped = int(valid.size - np.count_nonzero(valid))
     out = cols.T  # (N, C)
     if dropped:

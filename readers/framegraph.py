@@ -13,11 +13,13 @@ one; both are counted and warned about once per edge.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
 
-from readers.posetrack import DEFAULT_TOLERANCE_NS, interpolate, matrices_from_quat, normalise_quats
+from readers.posetrack import (DEFAULT_TOLERANCE_NS, interpolate, matrices_from_quat,
+                               matrix_from_quat, normalise_quat, pose_at)
 from workbench.errors import PoseError
 
 __all__ = ["FrameGraph"]
@@ -44,7 +46,7 @@ class _Edge:
     def name(self) -> str:
         return f"{self.parent} -> {self.child}"
 
-    def add(self, t_ns: int, q: np.ndarray, tr: np.ndarray, static: bool) -> None:
+    def add(self, t_ns: int, q: tuple, tr: tuple, static: bool) -> None:
         self._first = None
         if static or self.static:
             if not static:
@@ -86,9 +88,12 @@ class _Edge:
         """(K, 4, 4) parent_from_child at (K,) int64 times."""
         if self.static or (forced and self.n == 1):
             if self._first is None:
-                self._first = matrices_from_quat(self.q[0], self.tr[0])
+                self._first = matrix_from_quat(self.q[0], self.tr[0])
             return self._first[None] if times.size == 1 else \
                 np.broadcast_to(self._first, (times.size, 4, 4))
+        if times.size == 1:  # the per-sweep lookup: scalar arithmetic, same rule
+            return pose_at(self.t[:self.n], self.q[:self.n], self.tr[:self.n], int(times[0]),
+                           tolerance_ns=tolerance_ns, what=f"transform {self.name}")[None]
         q, tr = interpolate(self.t[:self.n], self.q[:self.n], self.tr[:self.n], times,
                             tolerance_ns=tolerance_ns, what=f"transform {self.name}")
         return matrices_from_quat(q, tr)
@@ -108,10 +113,10 @@ class FrameGraph:
         if not parent or not child or parent == child:
             raise PoseError(f"transform {parent!r} -> {child!r}: expected two distinct, "
                             f"non-empty frame ids")
-        q = normalise_quats(quat_xyzw, what=f"transform {parent} -> {child}")
-        tr = np.asarray(translation, dtype=np.float64)
-        if not np.all(np.isfinite(tr)):
-            raise PoseError(f"transform {parent} -> {child}: non-finite translation {tr.tolist()}")
+        q = normalise_quat(quat_xyzw, what=f"transform {parent} -> {child}")
+        tr = tuple(float(v) for v in translation)
+        if len(tr) != 3 or not all(math.isfinite(v) for v in tr):
+            raise PoseError(f"transform {parent} -> {child}: non-finite translation {list(tr)}")
         edge = self._edges.get(child)
         if edge is None:
             if child in self.path_to_root(parent):

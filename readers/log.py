@@ -32,7 +32,6 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from readers._prefetch import prefetch
 from readers.cloud import CloudDecoder, DecodedCloud
 from readers.decoders import DECODERS, find_decoder
 from readers.discovery import (Candidates, find_candidates, list_channels, select_lidar,
@@ -183,21 +182,18 @@ class Log:
                 reader.add(graph, schema, channel, message)
                 self._seen_static.add(channel.topic)
         pending: deque[_Pending] = deque()
+        # Chunks are read ahead in a thread (file, decompression, CRC: long calls that release
+        # the GIL) while this one decodes; cloud payloads stay where they lie (views into the
+        # chunk or the file's map), so each is read once, by the copy into the points array.
+        kw = dict(view_topics=(self.lidar_topic,), read_ahead=True)
         if everything:
-            records = self._source.iter_messages()
+            records = self._source.iter_messages(**kw)
         else:
             records = self._source.iter_messages(
                 sorted(pose_topics | {self.lidar_topic}),
                 start_ns=None if start is None else start - _POSE_MARGIN_NS,
-                end_ns=None if end is None else end + _POSE_MARGIN_NS)
-        def prepare(record):
-            # In the reading thread: pose messages are pure-Python decoding, cheap next to a
-            # cloud's, and doing them there leaves this thread the clouds (numpy, GIL released).
-            if record[1].topic in pose_topics:
-                return record, reader.samples(*record)
-            return record, None
-
-        for record, samples in prefetch(records, fn=prepare):
+                end_ns=None if end is None else end + _POSE_MARGIN_NS, **kw)
+        for record in records:
             schema, channel, message = record
             now = message.log_time
             if channel.topic == self.lidar_topic:
@@ -206,7 +202,7 @@ class Log:
                 elif everything:
                     yield record
             elif channel.topic in pose_topics:
-                reader.add_samples(graph, channel, samples)
+                reader.add(graph, schema, channel, message)
                 self._seen_static.add(channel.topic)
                 if everything:
                     yield record

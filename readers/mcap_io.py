@@ -36,6 +36,7 @@ from readers._mcap_scan import (
     FOOTER_SIZE, MAGIC, MAX_UNCOMPRESSED, PARSE_ERRORS, RECORD_HEADER, iter_inner,
     parse_chunk_header, parse_record, read_at,
 )
+from readers._prefetch import prefetch
 from readers.mcap_health import ChunkInfo, LogHealth
 from workbench.errors import CorruptLogError, DeterministicError, NotMcapError
 
@@ -219,16 +220,26 @@ class McapSource:
     # -- messages ----------------------------------------------------------------------------
     def iter_messages(
         self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-        end_ns: int | None = None,
+        end_ns: int | None = None, *, view_topics: Iterable[str] = (), read_ahead: bool = False,
     ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        """(schema, channel, message) in log-time order (ties: file order), [start_ns, end_ns)."""
+        """(schema, channel, message) in log-time order (ties: file order), [start_ns, end_ns).
+
+        `message.data` is `bytes`, except on `view_topics` on the indexed path: there it may be
+        a read-only `memoryview` equal to those bytes, over the decompressed chunk or a map of
+        the file, so large payloads read once are never copied (see `readers._mcap_indexed`).
+        `read_ahead` reads (decompresses, CRC-checks) in a background thread ahead of the
+        caller, so the caller's own work on the messages overlaps with it.
+        """
         topics = None if topics is None else list(topics)
         if self.mode == "indexed":
-            yield from self._iter_indexed(topics, start_ns, end_ns)
+            names = frozenset(view_topics)
+            views = frozenset(cid for cid, ch in self.channels.items() if ch.topic in names)
+            yield from self._iter_indexed(topics, start_ns, end_ns, views, read_ahead)
         else:
-            yield from self._iter_scanned(topics, start_ns, end_ns, None)
+            it = self._iter_scanned(topics, start_ns, end_ns, None)
+            yield from prefetch(it) if read_ahead else it
 
-    def _iter_indexed(self, topics, start_ns, end_ns):
+    def _iter_indexed(self, topics, start_ns, end_ns, views, read_ahead):
         # Both paths yield in the same total order (log time, chunk offset, place in chunk), so
         # after a failure the scan path resumes exactly after the last (log_time, n-th at that
         # time) pair the indexed path yielded: the failing chunk had not been opened before.
@@ -236,7 +247,7 @@ class McapSource:
         try:
             with open(self.path, "rb", buffering=_BUFFER) as f:
                 for item in iter_indexed(f, self._chunk_indexes, self.schemas, self.channels,
-                                         topics, start_ns, end_ns):
+                                         topics, start_ns, end_ns, views, read_ahead):
                     t = item[2].log_time
                     if t == last_t:
                         n_at_t += 1
@@ -249,7 +260,8 @@ class McapSource:
         self.mode = "scan"
         if self._scan is None:
             self._run_scan()
-        yield from self._iter_scanned(topics, start_ns, end_ns, (last_t, n_at_t))
+        it = self._iter_scanned(topics, start_ns, end_ns, (last_t, n_at_t))
+        yield from prefetch(it) if read_ahead else it
 
     def _iter_scanned(self, topics, start_ns, end_ns, resume):
         wanted = None if topics is None else \

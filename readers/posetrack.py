@@ -8,6 +8,8 @@ Queries within `tolerance_ns` outside the covered span are extrapolated from the
 
 from __future__ import annotations
 
+import bisect
+import math
 import warnings
 
 import numpy as np
@@ -19,7 +21,10 @@ __all__ = [
     "PoseTrack",
     "interpolate",
     "matrices_from_quat",
+    "matrix_from_quat",
+    "normalise_quat",
     "normalise_quats",
+    "pose_at",
     "quat_from_matrices",
     "slerp",
 ]
@@ -44,6 +49,18 @@ def matrices_from_quat(quat_xyzw: np.ndarray, translation: np.ndarray) -> np.nda
     out[..., :3, 3] = translation
     out[..., 3, 3] = 1.0
     return out
+
+
+def matrix_from_quat(q_xyzw, translation) -> np.ndarray:
+    """One xyzw unit quaternion + translation -> (4, 4) float64: `matrices_from_quat` for a
+    single pose in scalar arithmetic (a few microseconds instead of a dozen numpy calls)."""
+    x, y, z, w = (float(v) for v in q_xyzw)
+    tx, ty, tz = (float(v) for v in translation)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), tx],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), ty],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), tz],
+        [0.0, 0.0, 0.0, 1.0]])
 
 
 def quat_from_matrices(poses: np.ndarray, *, what: str = "pose") -> np.ndarray:
@@ -71,6 +88,16 @@ def normalise_quats(quat_xyzw: np.ndarray, *, what: str = "pose") -> np.ndarray:
         raise PoseError(f"{what} #{i}: quaternion {np.atleast_2d(q)[i].tolist()} is not unit "
                         f"length (|q|={np.atleast_1d(norm)[i]:.6g}); expected |q|=1")
     return q / norm[..., None]
+
+
+def normalise_quat(q_xyzw, *, what: str = "pose") -> tuple[float, float, float, float]:
+    """`normalise_quats` for one quaternion, in scalar arithmetic (same checks, same error)."""
+    x, y, z, w = (float(v) for v in q_xyzw)
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (math.isfinite(norm) and abs(norm - 1.0) <= 1e-2):
+        raise PoseError(f"{what} #0: quaternion {[x, y, z, w]} is not unit length "
+                        f"(|q|={norm:.6g}); expected |q|=1")
+    return x / norm, y / norm, z / norm, w / norm
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -118,6 +145,43 @@ def interpolate(
     alpha = (q_ns - t0).astype(np.float64) / (t_ns[i + 1] - t0).astype(np.float64)  # (K,)
     trans = translation[i] + alpha[:, None] * (translation[i + 1] - translation[i])
     return slerp(quat_xyzw[i], quat_xyzw[i + 1], alpha), trans
+
+
+def pose_at(t_ns: np.ndarray, quat_xyzw: np.ndarray, translation: np.ndarray, query_ns: int,
+            *, tolerance_ns: int = DEFAULT_TOLERANCE_NS, what: str = "pose") -> np.ndarray:
+    """`interpolate` at one time, as a (4, 4) pose: the same rule and errors, in scalar
+    arithmetic, for the one lookup per sweep of a streaming reader."""
+    m = t_ns.shape[0]
+    if m == 0:
+        raise PoseError(f"{what}: no samples to interpolate")
+    first, last, q_ns = int(t_ns[0]), int(t_ns[m - 1]), int(query_ns)
+    if q_ns < first - tolerance_ns or q_ns > last + tolerance_ns:
+        gap = first - q_ns if q_ns < first else q_ns - last
+        raise ExtrapolationError(
+            f"{what}: pose requested at t={q_ns} ns, outside the covered span [{first}, {last}] "
+            f"ns by {gap / 1e6:.3f} ms (extrapolation tolerance {tolerance_ns / 1e6:.3f} ms)")
+    if m == 1:
+        return matrix_from_quat(quat_xyzw[0], translation[0])
+    # bisect, not np.searchsorted: that one releases the GIL, and taking it back can wait on
+    # the read-ahead thread for longer than the whole lookup takes.
+    i = min(max(bisect.bisect_right(t_ns, q_ns) - 1, 0), m - 2)
+    t0, t1 = int(t_ns[i]), int(t_ns[i + 1])
+    alpha = (q_ns - t0) / (t1 - t0)
+    a, b = quat_xyzw[i].tolist(), quat_xyzw[i + 1].tolist()
+    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    if dot < 0:  # shortest arc, as `slerp`
+        b, dot = [-v for v in b], -dot
+    theta = math.acos(min(dot, 1.0))
+    sin_t = math.sin(theta)
+    if sin_t < 1e-9:
+        w0, w1 = 1.0 - alpha, alpha
+    else:
+        w0, w1 = math.sin((1.0 - alpha) * theta) / sin_t, math.sin(alpha * theta) / sin_t
+    q = [w0 * u + w1 * v for u, v in zip(a, b)]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    p0, p1 = translation[i].tolist(), translation[i + 1].tolist()
+    return matrix_from_quat([v / norm for v in q],
+                            [u + alpha * (v - u) for u, v in zip(p0, p1)])
 
 
 class PoseTrack:
@@ -179,6 +243,9 @@ class PoseTrack:
 
     def at(self, t_ns) -> np.ndarray:
         """Pose (4, 4) at a scalar time, or (K, 4, 4) at a (K,) array of times."""
+        if np.ndim(t_ns) == 0:
+            return pose_at(self.t_ns, self.quat_xyzw, self.translation, t_ns,
+                           tolerance_ns=self.tolerance_ns, what=self.name)
         quat, trans = interpolate(self.t_ns, self.quat_xyzw, self.translation, t_ns,
                                   tolerance_ns=self.tolerance_ns, what=self.name)
         out = matrices_from_quat(quat, trans)

@@ -1,4 +1,5 @@
-"""The MCAP format's own conformance suite: every variant read by both of McapSource's paths.
+"""The MCAP format's own conformance suite: every variant read by both of McapSource's paths
+(and by the indexed one again with payload views and its read-ahead thread).
 
 Each JSON in ../shared/data/mcap-conformance lists the records of one .mcap variant in file order
 (chunk and message-index records implied by the `ch`/`mx` features). The test builds the binary
@@ -133,6 +134,22 @@ def test_variant_reads_exactly_its_records(spec_path: Path, recover: bool, tmp_p
         assert schema == (src.schemas[channel.schema_id] if channel.schema_id else None)
     assert list(src.iter_attachments()) == _data_records(records, Attachment)
     assert list(src.iter_metadata()) == _data_records(records, Metadata)
+
+
+@pytest.mark.skipif(not FILES, reason=f"conformance suite not found at {DATA}")
+@pytest.mark.parametrize("spec_path", FILES, ids=[p.stem for p in FILES])
+def test_variant_reads_the_same_with_views_and_read_ahead(spec_path: Path, tmp_path):
+    """Payload views (every topic) and the read-ahead thread give the same messages."""
+    data, records = build(json.loads(spec_path.read_text()))
+    path = tmp_path / "variant.mcap"
+    path.write_bytes(data)
+    src = McapSource(path)
+    topics = [c.topic for c in src.channels.values()]
+    got = [m for _, _, m in src.iter_messages(view_topics=topics, read_ahead=True)]
+    expected = sorted(_data_records(records, Message), key=lambda m: m.log_time)
+    assert [(m.channel_id, m.sequence, m.log_time, m.publish_time, bytes(m.data)) for m in got] \
+        == [(m.channel_id, m.sequence, m.log_time, m.publish_time, m.data) for m in expected]
+    assert src.health.ok, src.health.problems
 
 
 def test_suite_has_every_variant():

@@ -151,6 +151,27 @@ def test_slerp_matches_scipy_for_arrays():
     np.testing.assert_allclose(got[5], PoseTrack(t, poses).at(int(q[5])), atol=1e-15)
 
 
+def test_scalar_lookup_matches_the_vectorised_one():
+    """One-time lookups (scalar arithmetic) agree with array lookups: near-equal and antipodal
+    neighbours, sample times, extrapolation within the tolerance, and the same errors."""
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.choice(10**9, 40, replace=False)).astype(np.int64)
+    quat = Rotation.random(40, random_state=1).as_quat()
+    quat[5], quat[7] = -quat[4], quat[6]
+    g = FrameGraph(tolerance_ns=50 * MS)
+    for k in range(40):
+        g.add("odom", "base", int(t[k]), quat[k], rng.normal(size=3))
+    times = np.concatenate([t, rng.integers(t[0] - 49 * MS, t[-1] + 49 * MS, 300)])
+    np.testing.assert_allclose(np.stack([g.lookup("odom", "base", int(q)) for q in times]),
+                               g.lookup("odom", "base", times), atol=1e-12)
+    for bad in (int(t[0]) - 51 * MS, int(t[-1]) + 51 * MS):
+        with pytest.raises(ExtrapolationError) as scalar:
+            g.lookup("odom", "base", bad)
+        with pytest.raises(ExtrapolationError) as array:
+            g.lookup("odom", "base", np.array([bad]))
+        assert str(scalar.value) == str(array.value)
+
+
 def test_extrapolation_error_names_time_span_and_gap():
     """A query past the tolerance names the requested time, the covered span and the gap."""
     track = PoseTrack([1_000 * MS, 2_000 * MS], np.stack([np.eye(4)] * 2), tolerance_ns=50 * MS)
