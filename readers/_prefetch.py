@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from typing import Iterator, TypeVar
+from typing import Iterable, Iterator, TypeVar
 
 __all__ = ["prefetch"]
 
@@ -25,11 +25,13 @@ class _Raised:
         self.exc = exc
 
 
-def prefetch(it: Iterator[T], depth: int = 4) -> Iterator[T]:
-    """Yield the items of `it`, produced `depth` ahead in a daemon thread; an exception of `it`
-    is re-raised here, after the items before it."""
+def prefetch(items: Iterable[T], depth: int = 4, *, name: str = "readers-prefetch") -> Iterator[T]:
+    """Yield `items`, produced `depth` ahead in a daemon thread named `name`; an exception of the
+    iteration is re-raised here, after the items before it. Closing this generator stops the
+    thread and closes `items`' iterator."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
+    it = iter(items)
 
     def put(item) -> bool:
         while not stop.is_set():
@@ -53,7 +55,7 @@ def prefetch(it: Iterator[T], depth: int = 4) -> Iterator[T]:
             if close is not None:
                 close()
 
-    thread = threading.Thread(target=run, name="readers-prefetch", daemon=True)
+    thread = threading.Thread(target=run, name=name, daemon=True)
     thread.start()
     try:
         while True:

@@ -14,63 +14,21 @@ import queue
 import threading
 from typing import Callable, Iterable, Iterator, TypeVar
 
+from readers._prefetch import prefetch
+
 __all__ = ["WriteBehind", "read_ahead"]
 
 T = TypeVar("T")
 _STOP = None
-_END = object()
-
-
-class _Raised:
-    def __init__(self, exc: BaseException) -> None:
-        self.exc = exc
 
 
 def read_ahead(items: Iterable[T], *, depth: int = 2, name: str = "read-ahead") -> Iterator[T]:
     """Yield `items`, iterated in a daemon thread up to `depth` ahead of the consumer (so give
     it coarse items: a small record each would keep it only `depth` records ahead). An
     exception of the iteration is re-raised here, in order; closing this generator stops the
-    thread and closes `items`' iterator.
+    thread and closes `items`' iterator. (The readers' chunk prefetch, with annotate's defaults.)
     """
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-    it = iter(items)
-
-    def put(x) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(x, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def run() -> None:
-        try:
-            for item in it:
-                if not put(item):
-                    return
-            put(_END)
-        except BaseException as e:  # handed to the consumer, which raises it
-            put(_Raised(e))
-        finally:
-            close = getattr(it, "close", None)
-            if close is not None:
-                close()
-
-    thread = threading.Thread(target=run, name=name, daemon=True)
-    thread.start()
-    try:
-        while True:
-            x = q.get()
-            if x is _END:
-                return
-            if isinstance(x, _Raised):
-                raise x.exc
-            yield x
-    finally:
-        stop.set()
-        thread.join()
+    return prefetch(items, depth, name=name)
 
 
 class WriteBehind:
