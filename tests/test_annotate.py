@@ -423,10 +423,12 @@ def _rerun() -> str:
     return exe
 
 
-def test_rerun_mcap_check_and_convert_accept_the_output(tmp_path):
-    """`rerun mcap check` finds no problem and `rerun mcap convert` writes an .rrd."""
+@pytest.mark.parametrize("compression", [Compression.LZ4, Compression.ZSTD], ids=["lz4", "zstd"])
+def test_rerun_mcap_check_and_convert_accept_the_output(tmp_path, compression):
+    """`rerun mcap check` finds no problem and `rerun mcap convert` writes an .rrd (zstd: the
+    default level-1 chunks written by our own MCAP writer)."""
     exe = _rerun()
-    src = _drive_log(tmp_path / "in.mcap", n_sweeps=4)
+    src = _drive_log(tmp_path / "in.mcap", n_sweeps=4, compression=compression)
     annotate_log(src, weights=_checkpoint(tmp_path, moving=True))
     out = tmp_path / "in.motion.mcap"
     check = subprocess.run([exe, "mcap", "check", str(out)], capture_output=True, text=True,

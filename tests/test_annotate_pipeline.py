@@ -3,7 +3,6 @@ zstd level options, the read-ahead stage, the zero-copy protobuf encoding of lar
 
 from __future__ import annotations
 
-import subprocess
 import threading
 
 import numpy as np
@@ -14,7 +13,7 @@ from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from mcap.reader import make_reader
 
 from readers.writer import Compression
-from tests.test_annotate import MOTION, _checkpoint, _drive_log, _records, _rerun
+from tests.test_annotate import _checkpoint, _drive_log, _records
 from workbench._write_behind import read_ahead
 from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
 from workbench.errors import ConfigError
@@ -83,18 +82,6 @@ def test_zstd_level_applies_to_a_zstd_output(tmp_path):
             chunks = make_reader(f).get_summary().chunk_indexes
         assert {c.compression for c in chunks} == {"zstd"}
     assert messages[19] == messages[-5] and sizes[19] < sizes[-5]
-
-
-def test_rerun_mcap_check_accepts_a_zstd_level_1_output(tmp_path):
-    """The default zstd output (level 1, written by ChunkedMcapWriter) passes `rerun mcap check`."""
-    exe = _rerun()
-    src = _drive_log(tmp_path / "in.mcap", n_sweeps=3, compression=Compression.ZSTD)
-    annotate_log(src, weights=_checkpoint(tmp_path, moving=True))
-    out = tmp_path / "in.motion.mcap"
-    check = subprocess.run([exe, "mcap", "check", str(out)], capture_output=True, text=True,
-                           timeout=120)
-    assert check.returncode == 0 and "PROBLEM" not in check.stdout, check.stdout + check.stderr
-    assert all(topic in check.stdout for topic in MOTION)
 
 
 def test_read_ahead_yields_in_order_from_another_thread():
