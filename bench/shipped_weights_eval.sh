@@ -5,16 +5,9 @@ set -euo pipefail
 W=${WEIGHTS:-workbench/weights/amdnet_rnn.safetensors}
 OUT=${OUT:-results}
 BENCH_LOGS=${BENCH_LOGS:-runs/bench}
-mkdir -p "$OUT" "$BENCH_LOGS"
-.venv/bin/python - "$BENCH_LOGS" <<'PY'
-import sys
-from pathlib import Path
-from workbench.sim import preset_config, simulate_log
-for seed in range(3):
-    p = Path(sys.argv[1]) / f"benchmark_{seed:03d}.mcap"
-    if not p.exists():
-        simulate_log(preset_config("benchmark", seed=seed, duration_s=10), p)
-PY
+mkdir -p "$OUT"
+. "$(dirname "$0")/benchmark_logs.sh"
+ensure_benchmark_logs "$BENCH_LOGS"
 .venv/bin/workbench eval "$BENCH_LOGS"/benchmark_00{0,1,2}.mcap --out "$OUT/benchmark" \
   --weights AMDNet-RNN="$W" --baselines zero,icp-pointwise,oracle --max-sweeps 60 --warmup 4 --force --quiet
 if [ -d ../shared/data/av2-sample/7fab2350 ]; then

@@ -6,16 +6,9 @@ set -euo pipefail
 RUNS=${RUNS:-runs/variants}
 OUT=${OUT:-results}
 BENCH_LOGS=${BENCH_LOGS:-runs/bench}
-mkdir -p "$OUT" "$BENCH_LOGS"
-.venv/bin/python - "$BENCH_LOGS" <<'PY'
-import sys
-from pathlib import Path
-from workbench.sim import preset_config, simulate_log
-for seed in range(3):
-    p = Path(sys.argv[1]) / f"benchmark_{seed:03d}.mcap"
-    if not p.exists():
-        simulate_log(preset_config("benchmark", seed=seed, duration_s=10), p)
-PY
+mkdir -p "$OUT"
+. "$(dirname "$0")/benchmark_logs.sh"
+ensure_benchmark_logs "$BENCH_LOGS"
 args=()
 for pair in AMDNet-RNN:rnn AMDNet-3Dconv:3dconv AMDNet-3Dconv-PCT:pct AMDNet-RNN-no-odo:no-odo; do
   name=${pair%%:*}; dir=$RUNS/${pair##*:}
