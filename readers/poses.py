@@ -21,7 +21,6 @@ import enum
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
-from readers._ros2_poses import Parser, parser_for
 from readers.framegraph import FrameGraph
 from workbench.errors import DecodeError, PoseError
 
@@ -163,33 +162,24 @@ _EXTRACTORS: dict[tuple[str, str], Callable[[Any], list]] = {
 
 
 class PoseMessageReader:
-    """Decodes pose messages (any supported schema) and adds their samples to a `FrameGraph`.
-
-    ROS 2 TFMessage, Odometry and PoseStamped in plain CDR with their standard definitions are
-    read by the struct-based parsers of `readers._ros2_poses` (~6x faster); everything else, and
-    any message those do not recognise, by `mcap_ros2` / `mcap_protobuf`.
-    """
+    """Decodes pose messages (any supported schema) and adds their samples to a `FrameGraph`."""
 
     def __init__(self) -> None:
         from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
         from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
         self._factories = (Ros2Decoders(), ProtobufDecoders())
-        self._decoders: dict[int, tuple[Parser | None, Callable, Callable]] = {}
+        self._decoders: dict[int, tuple[Callable, Callable]] = {}
 
-    def _decoder(self, schema, channel) -> tuple[Parser | None, Callable, Callable]:
+    def _decoder(self, schema, channel) -> tuple[Callable, Callable]:
         key = (schema.encoding, schema.name)
         if key not in _EXTRACTORS:
             raise DecodeError(f"channel {channel.topic}: schema {schema.name!r} "
                               f"({schema.encoding}) is not a pose schema")
-        fast = None
-        if schema.encoding == "ros2msg":
-            fast = parser_for(schema.name, bytes(schema.data).decode("utf-8", "replace"),
-                              channel.message_encoding)
         for factory in self._factories:
             decode = factory.decoder_for(channel.message_encoding, schema)
             if decode is not None:
-                return fast, decode, _EXTRACTORS[key]
+                return decode, _EXTRACTORS[key]
         raise DecodeError(f"channel {channel.topic}: cannot decode message encoding "
                           f"{channel.message_encoding!r} for schema {schema.name!r}")
 
@@ -203,12 +193,10 @@ class PoseMessageReader:
         entry = self._decoders.get(channel.id)
         if entry is None:
             entry = self._decoders[channel.id] = self._decoder(schema, channel)
-        fast, decode, extract = entry
+        decode, extract = entry
         try:
-            samples = None if fast is None else fast(message.data)
-            if samples is None:  # no fast parser, or one that does not know this encapsulation
-                samples = extract(decode(message.data))
-        except PoseError:
+            samples = extract(decode(message.data))
+        except (PoseError, DecodeError):
             raise
         except Exception as e:  # a malformed payload surfaces from deep inside the decoder
             raise DecodeError(f"channel {channel.topic}: cannot decode {schema.name} message at "
