@@ -96,14 +96,15 @@ def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
     bytes, one thread. views: the cloud payloads as views (what the sweep reader asks for), one
     thread. +decode: that and each cloud decoded into its points array. +tf: that and the
     /tf messages decoded and added to a FrameGraph. sweeps(no pose) / sweeps: `open_log` with
-    its read-ahead thread, without poses / as timed above.
+    its read-ahead thread, without poses / as timed above; and of the latter, the CPU of the
+    consuming thread alone (decode + poses; the read-ahead thread reads and CRC-checks).
     """
-    def cpu_ms(fn) -> float:
+    def cpu_ms(fn, clock=time.process_time) -> float:
         times = []
         for _ in range(repeat):
-            c = time.process_time()
+            c = clock()
             fn()
-            times.append(time.process_time() - c)
+            times.append(clock() - c)
         return statistics.median(times) / n_sweeps * 1e3
 
     def views(decode: bool = False, tf: bool = False):
@@ -122,7 +123,9 @@ def breakdown(path: Path, n_sweeps: int, repeat: int) -> str:
         "sweeps(no pose)": lambda: sum(1 for _ in open_log(path, pose_source="none").sweeps()),
         "sweeps": lambda: sum(1 for _ in open_log(path).sweeps()),
     }
-    return "  ".join(f"{k} {cpu_ms(fn):.2f}" for k, fn in parts.items())
+    out = "  ".join(f"{k} {cpu_ms(fn):.2f}" for k, fn in parts.items())
+    main = cpu_ms(parts["sweeps"], time.thread_time)  # the decoding thread: the critical path
+    return f"{out}  (sweeps: this thread {main:.2f}, read-ahead thread the rest)"
 
 
 def _cpu_pressure() -> str:

@@ -1,28 +1,28 @@
-"""Where a chunk's bytes live while its messages are read: reused buffers and a map of the file.
+"""Where a chunk's bytes live while its messages are read: reused buffers.
 
 Why: a multi-megabyte buffer fresh from the allocator is new memory, and every 4 KiB page of it
 costs a page fault and a zeroing on first touch: ~1 ms per 4 MB measured on the dev VM, as much
 as decompressing it. It hits hardest in a reading thread, whose allocator arena gives freed
 memory back to the kernel eagerly. So:
 
-- `BufferPool` hands out decompression buffers and takes each back once nothing refers to it any
-  more (no payload view of it lives: views hold a reference to the buffer's owner array, so its
-  reference count says when it is free). In steady state no chunk touches fresh memory.
+- `BufferPool` hands out chunk buffers (read or decompressed into) and takes each back once
+  nothing refers to it any more (no payload view of it lives: views hold a reference to the
+  buffer's owner array, so its reference count says when it is free). In steady state no chunk
+  touches fresh memory.
 - `decompress_into` decompresses zstd / lz4 straight into such a buffer.
-- `FileMap` maps the file read-only, so compressed data is decompressed, and views into
-  uncompressed chunks are read, in the page cache itself: no copy out of the kernel at all.
-  Windows of the file are mapped one at a time and unmapped once no view into them is left, so
-  resident memory stays flat in log length. Caveat of any map: truncating the file while it is
-  being read ends the process (SIGBUS) instead of raising; logs are written next to their final
-  name and renamed (`readers.writer`), never truncated in place.
+
+No maps of the file: an earlier version read uncompressed chunks through a read-only `mmap`
+(no copy out of the page cache), but touching a mapped page past the end of a file that another
+process has truncated kills the process with SIGBUS, and payload views live on in the caller
+long after the read. Chunks are now read (`pread`) into these buffers: a cut-off file gives a
+short read and a typed error. On the dev VM the read costs ~0.3 ms more CPU per 4 MB than the
+map, but no wall time (`bench/bench_readers.py`, side by side): the decode then reads a buffer
+just written instead of the page cache, and the read runs in the read-ahead thread.
 """
 
 from __future__ import annotations
 
-import mmap
-import os
 import sys
-from typing import IO
 
 import lz4.frame
 import numpy as np
@@ -30,10 +30,10 @@ import zstandard
 
 __all__: list[str] = []  # private to readers._mcap_indexed
 
-WINDOW_BYTES = 32 << 20  # of the file mapped at a time (a run of whole chunks)
 _POOLED = 1 << 20  # buffers from this size up are pooled; smaller ones are cheap to allocate
 _POOL_SIZE = 8  # owner arrays kept at most (a chunk being read, read ahead, and in use)
 _LZ4_PIECE = 2 << 20  # lz4 output per call: large enough to be fast, small enough to be reused
+_INPUT_PIECE = 1 << 20  # compressed bytes pulled at a time from a source with `read`
 
 
 class DecompressError(Exception):
@@ -80,11 +80,14 @@ class BufferPool:
 def decompress_into(compression: str, data, out: np.ndarray,
                     zstd: zstandard.ZstdDecompressor) -> None:
     """Decompress `data` into all of `out`; `DecompressError` unless it gives exactly
-    `len(out)` bytes. Both decompressors release the GIL while they work."""
+    `len(out)` bytes. `data` is a buffer, or a source with `read(n)` (pieces of the compressed
+    bytes, pulled as needed: each is decompressed while still in cache). Both decompressors
+    release the GIL while they work."""
     size = out.size
     try:
         if compression == "zstd":
-            reader, n, view = zstd.stream_reader(data), 0, memoryview(out)
+            reader = zstd.stream_reader(data, read_size=_INPUT_PIECE)
+            n, view = 0, memoryview(out)
             while n < size:
                 k = reader.readinto(view[n:])
                 if not k:
@@ -92,17 +95,24 @@ def decompress_into(compression: str, data, out: np.ndarray,
                 n += k
             extra = len(reader.read(1)) if n == size else 0
         elif compression == "lz4":
-            dec, n, src, extra = lz4.frame.LZ4FrameDecompressor(), 0, data, 0
+            dec, n, extra = lz4.frame.LZ4FrameDecompressor(), 0, 0
+            if hasattr(data, "read"):
+                pull = data.read
+            else:
+                whole = iter((data,))
+                pull = lambda _: next(whole, b"")  # noqa: E731
             while not dec.eof:
+                src = pull(_INPUT_PIECE) if dec.needs_input else b""
+                if dec.needs_input and not len(src):
+                    break  # cut off: no more input
                 piece = dec.decompress(src, max_length=_LZ4_PIECE)
-                src = b""
                 if n + len(piece) > size:
                     extra = n + len(piece) - size
                     break
                 np.copyto(out[n:n + len(piece)], np.frombuffer(piece, np.uint8))  # GIL freed
                 n += len(piece)
-                if not piece:
-                    break  # cut off: no more output without more input
+                if not piece and not len(src):
+                    break  # no progress either way
         else:
             raise DecompressError(f"unsupported compression {compression!r}")
     except (zstandard.ZstdError, RuntimeError, ValueError) as exc:
@@ -110,43 +120,3 @@ def decompress_into(compression: str, data, out: np.ndarray,
     if n != size or extra:
         got = f"more than {size}" if extra else str(n)
         raise DecompressError(f"{compression} data gives {got} bytes, its header says {size}")
-
-
-class FileMap:
-    """Read-only maps of a file, a window of at least `WINDOW_BYTES` (a run of chunks) at a
-    time. A payload view keeps its window mapped; a window that nothing refers to any more is
-    unmapped by its deallocation (which releases the GIL), so resident memory stays at the
-    windows in use, flat in log length. Each live window holds a file descriptor (mmap's own
-    duplicate), so a consumer keeping payloads from all over a 2 GB log holds ~64."""
-
-    def __init__(self, fd: int, size: int) -> None:
-        self._fd, self._size = fd, size
-        self._start = self._end = 0
-        self._window: memoryview | None = None  # over the current mmap; slices keep it alive
-        self._failed = False  # a file system without maps: stop asking
-
-    @classmethod
-    def open(cls, f: IO[bytes]) -> "FileMap | None":
-        try:
-            fd = f.fileno()
-            return cls(fd, os.fstat(fd).st_size)
-        except (OSError, ValueError, AttributeError):  # not a real file: plain reads
-            return None
-
-    def view(self, start: int, length: int) -> memoryview | None:
-        """The bytes [start, start + length) in place, or None where they cannot be mapped
-        (past the end of the file, or a file system without maps: the caller reads them)."""
-        if self._window is None or not (self._start <= start and start + length <= self._end):
-            if self._failed or start + length > self._size:
-                return None
-            lo = start - start % mmap.ALLOCATIONGRANULARITY
-            hi = min(self._size, max(start + length, lo + WINDOW_BYTES))
-            self._window = None  # let the previous window go before mapping the next
-            try:
-                self._window = memoryview(mmap.mmap(self._fd, hi - lo, access=mmap.ACCESS_READ,
-                                                    offset=lo))
-            except (OSError, ValueError, OverflowError):
-                self._failed = True
-                return None
-            self._start, self._end = lo, hi
-        return self._window[start - self._start:start - self._start + length]

@@ -14,10 +14,9 @@ It stands in for the stock `SeekingReader.iter_messages()` with `validate_crcs=T
 
 Views (`views`: channel ids whose payloads may stay where they lie; the sweep reader asks this
 for its cloud topic, whose payloads are large and read once): such a payload is a read-only
-`memoryview`, equal to the bytes, into the decompressed chunk (a pooled buffer, reused only once
-no view of it lives) or, for an uncompressed chunk, into a read-only map of the file, so the
-page cache is not copied at all (`readers._chunk_memory.FileMap`, with its caveat). With views,
-compressed data is also decompressed straight from the map.
+`memoryview`, equal to the bytes, into the chunk's buffer (a pooled buffer the chunk was read or
+decompressed into, reused only once no view of it lives), so it is never copied again. Nothing
+is ever mapped: see `ChunkReader` for why (a file truncated while it is read).
 
 Order (the stock reader's, and the recovery path's): (log_time, chunk offset, place in chunk),
 with a heap over chunks and their messages, so memory holds only the chunks that overlap in time.
@@ -29,14 +28,16 @@ scan path without yielding anything twice.
 from __future__ import annotations
 
 import heapq
+import os
 from typing import IO, Iterable, Iterator
 
+import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, ChunkIndex, Message, Schema
 
-from readers._chunk_memory import BufferPool, DecompressError, FileMap, decompress_into
+from readers._chunk_memory import BufferPool, DecompressError, decompress_into
 from readers._mcap_scan import MESSAGE_HEADER, RECORD_HEADER, crc32, parse_chunk_header
 from readers._prefetch import prefetch
 
@@ -113,27 +114,30 @@ def iter_indexed(
 
 
 class ChunkReader:
-    """Reads the chunks of one open file, each after checking its CRC (`messages`)."""
+    """Reads the chunks of one open file, each after checking its CRC (`messages`).
+
+    Every byte is read with `pread` into memory this reader owns (never a map of the file), so
+    a file that another process truncates while it is read gives short reads, hence a
+    `ChunkError`, and never a SIGBUS: touching a mapped page past a file's new end kills the
+    process, and payload views live on in the caller long after the read.
+    """
 
     def __init__(self, f: IO[bytes], views: frozenset[int] = _NO_VIEWS) -> None:
         self._f = f
         self._views = views
         self._zstd = zstandard.ZstdDecompressor()
-        self._map = FileMap.open(f) if views else None
         self._pool = BufferPool()
-        self._input = bytearray()  # compressed data (unmapped), reused: dead once inflated
+        self._input = np.empty(0, np.uint8)  # compressed zstd data, reused: dead once inflated
+        try:
+            self._fd: int | None = f.fileno()
+        except (OSError, AttributeError, ValueError):  # not a real file: seek + read
+            self._fd = None
 
     def messages(self, ci: ChunkIndex) -> list[Message]:
         """The messages of one chunk, in file order, after its CRC has been checked."""
-        f = self._f
         where = f"chunk at byte {ci.chunk_start_offset}"
         head_size = 9 + 32 + len(ci.compression.encode()) + 8
-        head = self._map.view(ci.chunk_start_offset, head_size) if self._map is not None else None
-        if head is None:
-            f.seek(ci.chunk_start_offset)
-            head = f.read(head_size)
-        else:
-            head = bytes(head)
+        head = self._read_bytes(ci.chunk_start_offset, head_size)
         hdr = parse_chunk_header(memoryview(head)[9:])
         opcode, length = RECORD_HEADER.unpack_from(head) if len(head) >= 9 else (None, None)
         if hdr is None or opcode != Opcode.CHUNK or length != ci.chunk_length - 9 or \
@@ -143,39 +147,77 @@ class ChunkReader:
         start, size = ci.chunk_start_offset + head_size, hdr.data_length
         if hdr.compression == "":
             if not self._views:
-                messages, crc = _read_plain(f, size, where)
+                self._f.seek(start)
+                messages, crc = _read_plain(self._f, size, where)
                 self._check_crc(hdr.uncompressed_crc, crc, where)
                 return messages
-            mapped = self._map.view(start, size) if self._map is not None else None
-            content = mapped if mapped is not None else \
-                self._read(self._pool.take(size), start, where)
+            content = self._pool.take(size)
+            crc = self._read_into(content, start, where, crc=hdr.uncompressed_crc != 0)
+            self._check_crc(hdr.uncompressed_crc, crc, where)
         else:
-            data = self._map.view(start, size) if self._map is not None else None
-            if data is None:
-                if len(self._input) < size:
-                    self._input = bytearray(size)
-                data = self._read(memoryview(self._input)[:size], start, where)
+            if hdr.compression == "lz4":  # it copies input it cannot use yet: feed it pieces
+                data = _FileRange(self, start, size)
+            else:  # zstd: fastest from one buffer (measured against pieces of 128 kB..4 MB)
+                if self._input.size < size:
+                    self._input = np.empty(size, np.uint8)
+                data = memoryview(self._input[:size])
+                self._read_into(data, start, where, crc=False)
             content = self._pool.take(hdr.uncompressed_size)
             try:
                 decompress_into(hdr.compression, data, content, self._zstd)
             except DecompressError as exc:
                 raise ChunkError(f"{where}: {exc}") from None
-        if hdr.uncompressed_crc != 0:
-            self._check_crc(hdr.uncompressed_crc, crc32(content), where)
+            if hdr.uncompressed_crc != 0:
+                self._check_crc(hdr.uncompressed_crc, crc32(content), where)
         return _parse_messages(content, where, self._views)
 
-    def _read(self, into, offset: int, where: str):
-        """Fill `into` (a writable buffer) from the file at `offset`; returns it."""
+    def _read_bytes(self, offset: int, n: int) -> bytes:
+        if self._fd is not None:
+            return os.pread(self._fd, n, offset)
         self._f.seek(offset)
-        if self._f.readinto(into) != len(into):
-            raise ChunkError(f"{where}: the file ends inside its data")
-        return into
+        return self._f.read(n)
+
+    def _read_into(self, into, offset: int, where: str, crc: bool = True) -> int:
+        """Fill `into` from the file at `offset`; returns the CRC-32 of its bytes (0 without
+        `crc`). One read and one CRC call for the whole chunk, each releasing the GIL: every
+        call is a point where this thread may wait for the GIL (a CRC checked piece by piece
+        while in cache was measured slower, not faster)."""
+        view, n = memoryview(into), 0
+        size = len(view)
+        while n < size:  # a regular file reads short only at its end (or on a signal)
+            got = os.preadv(self._fd, [view[n:]], offset + n) if self._fd is not None else \
+                self._seek_readinto(view[n:], offset + n)
+            if not got:
+                raise ChunkError(f"{where}: the file ends inside its data (byte {offset + n} "
+                                 f"of a chunk ending at {offset + size}): was it cut short "
+                                 f"while being read?")
+            n += got
+        return crc32(view) if crc else 0
+
+    def _seek_readinto(self, piece: memoryview, offset: int) -> int:
+        self._f.seek(offset)
+        return self._f.readinto(piece) or 0
 
     @staticmethod
     def _check_crc(stored: int, crc: int, where: str) -> None:
         if stored != 0 and crc != stored:
             raise ChunkError(f"{where}: CRC mismatch (stored {stored:#010x}, computed "
                              f"{crc:#010x})")
+
+
+class _FileRange:
+    """`read(n)` over the bytes [start, start + size) of a chunk reader's file (what the
+    decompressors pull compressed data from: a piece at a time, each inflated while in cache,
+    instead of one copy of the whole compressed chunk first). Reads past the end give b""."""
+
+    def __init__(self, reader: ChunkReader, start: int, size: int) -> None:
+        self._reader, self._pos, self._end = reader, start, start + size
+
+    def read(self, n: int = -1) -> bytes:
+        n = self._end - self._pos if n < 0 else min(n, self._end - self._pos)
+        data = self._reader._read_bytes(self._pos, n) if n > 0 else b""
+        self._pos += len(data)
+        return data
 
 
 def _parse_messages(content, where: str, views: frozenset[int] = _NO_VIEWS) -> list[Message]:

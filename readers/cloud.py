@@ -116,7 +116,29 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
     (C, N) array: each column is contiguous (Fortran order); use `np.ascontiguousarray` where
     row-major matters.
     """
-    names = view.dtype.names or ()
+    columns, out_names, time = _layout(view.dtype, what)
+    times = {}
+    if time is not None:
+        times[time] = _time_scale(view[time], stamp_ns)
+    cols = _columns(view, columns, times, len(out_names), stamp_ns)
+    dropped, valid = _invalid_returns(cols)
+    out = cols.T  # (N, C)
+    if dropped:
+        out = cols[:, valid].T
+    return out, out_names, dropped
+
+
+def _layout(dtype: np.dtype, what: str
+            ) -> tuple[list[tuple[str, int]], tuple[str, ...], str | None]:
+    """(source columns (field, width), output column names, time field) of a point dtype.
+
+    Cached per dtype: a log's clouds share one layout, and working it out costs more than
+    parsing the message header."""
+    key = (dtype, what)
+    hit = _LAYOUTS.get(key)
+    if hit is not None:
+        return hit
+    names = dtype.names or ()
     lower = {}
     for n in names:
         lower.setdefault(n.lower(), n)
@@ -125,17 +147,17 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
         raise DecodeError(f"{what}: no {'/'.join(missing)} field; fields are {list(names)}")
     xyz = [lower["x"], lower["y"], lower["z"]]
     for n in xyz:
-        if view.dtype.fields[n][0].shape:
+        if dtype.fields[n][0].shape:
             raise DecodeError(f"{what}: field {n!r} has count > 1; expected a scalar coordinate")
     intensity = _pick(lower, INTENSITY_NAMES)
     time = _pick(lower, TIME_NAMES)
     order = xyz + [n for n in (intensity, time) if n is not None]
-    order += sorted((n for n in names if n not in order), key=lambda n: view.dtype.fields[n][1])
+    order += sorted((n for n in names if n not in order), key=lambda n: dtype.fields[n][1])
 
     columns: list[tuple[str, int]] = []  # (source field, width)
     out_names: list[str] = []
     for n in order:
-        shape = view.dtype.fields[n][0].shape
+        shape = dtype.fields[n][0].shape
         width = int(np.prod(shape)) if shape else 1
         columns.append((n, width))
         if n == intensity:
@@ -151,58 +173,83 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
 
     if len(set(out_names)) != len(out_names):
         raise DecodeError(f"{what}: fields {list(names)} map to duplicate columns {out_names}")
-    times = {}
-    if time is not None:
-        times[time] = _time_scale(view[time], stamp_ns)
-    # Column-major: each column is one contiguous write (about 1.5x faster than strided writes
-    # into a row-major array); `points` is the (N, C) transpose view of it. The copies go in
-    # blocks of about _BLOCK_BYTES of the payload, so that every column of a block reads it from
-    # cache: column by column over the whole cloud reads the payload from memory C times.
+    if len(_LAYOUTS) >= 64:
+        _LAYOUTS.clear()
+    _LAYOUTS[key] = hit = (columns, tuple(out_names), time)
+    return hit
+
+
+def _columns(view: np.ndarray, columns: list[tuple[str, int]], times: dict, n_out: int,
+             stamp_ns: int) -> np.ndarray:
+    """(C, N) float32 from the structured view, one contiguous row per output column.
+
+    Column-major: each column is one contiguous write (about 1.5x faster than strided writes
+    into a row-major array); the caller's (N, C) points are the transpose view of it. The copies
+    go in blocks of about _BLOCK_BYTES of the payload, so that every column of a block reads it
+    from cache: column by column over the whole cloud reads the payload from memory C times.
+    Evenly spaced points (an unorganised cloud, or rows without padding) are walked as one
+    flat run, sliced in 1-D (cheaper per block than 2-D indexing); padded rows go by rows.
+    """
     n_points = int(np.prod(view.shape))
-    rows = view if view.ndim == 2 else view.reshape(1 if view.ndim < 2 else view.shape[0], -1)
-    H, W = rows.shape
-    cols = np.empty((len(out_names), n_points), np.float32)  # (C, N)
-    grid = cols.reshape(len(out_names), H, W)  # (C, H, W), a view of `cols`
-    plan, c = [], 0  # (destination, source, time kind, scale): (H, W) views, or (width, H, W)
+    cols = np.empty((n_out, n_points), np.float32)
+    if view.flags.c_contiguous:  # reshape is then a view: never a copy of the payload
+        rows, dst_all = view.reshape(-1), cols
+        step = max(1, _BLOCK_BYTES // max(1, view.dtype.itemsize))
+        length = n_points
+    else:  # (H, W) with padded rows: block along H
+        rows = view if view.ndim == 2 else view.reshape(view.shape[0], -1)
+        dst_all = cols.reshape(n_out, *rows.shape)  # (C, H, W), a view of `cols`
+        step = max(1, _BLOCK_BYTES // max(1, rows.dtype.itemsize * rows.shape[1]))
+        length = rows.shape[0]
+    plan, c = [], 0  # (destination, source, kind, scale); blocks slice the points axis
     for n, width in columns:
-        src = rows[n]  # strided view, no copy (also for organised clouds with padded rows)
+        src = rows[n]  # strided view, no copy
         if width > 1:
-            plan.append((grid[c:c + width], np.moveaxis(src, -1, 0), "multi", 1.0))
+            plan.append((dst_all[c:c + width], np.moveaxis(src, -1, 0), "multi", 1.0))
         else:
-            plan.append((grid[c], src) + times.get(n, ("", 1.0)))
+            plan.append((dst_all[c], src) + times.get(n, ("", 1.0)))
         c += width
-    if H == 1:  # one row (an unorganised cloud): blocks along it
-        step = max(1, _BLOCK_BYTES // max(1, rows.dtype.itemsize))
-        blocks = [np.s_[:, a:a + step] for a in range(0, W, step)]
-    else:
-        step = max(1, _BLOCK_BYTES // max(1, rows.dtype.itemsize * W))
-        blocks = [np.s_[a:a + step, :] for a in range(0, H, step)]
     sec, nsec = divmod(stamp_ns, 1_000_000_000)
-    for part in blocks:
+    for a in range(0, length, step):
+        b = a + step
         for dst, src, kind, scale in plan:
             if kind == "":
-                dst[part] = src[part]
+                dst[a:b] = src[a:b]
             elif kind == "multi":
-                dst[(slice(None),) + part] = src[(slice(None),) + part]
+                dst[:, a:b] = src[:, a:b]
             elif kind == "abs_s":  # subtract in float64 first: float32 s since 1970 is ~100 s
-                dst[part] = (src[part] - float(sec)) * scale - float(nsec)
+                dst[a:b] = (src[a:b] - float(sec)) * scale - float(nsec)
             elif kind == "abs_ns":
-                dst[part] = src[part] - float(stamp_ns)
+                dst[a:b] = src[a:b] - float(stamp_ns)
             else:
-                dst[part] = src[part]
+                dst[a:b] = src[a:b]
                 if kind == "rel_s":
-                    dst[part] *= np.float32(scale)
+                    dst[a:b] *= np.float32(scale)
+    return cols
 
+
+def _invalid_returns(cols: np.ndarray) -> tuple[int, np.ndarray | None]:
+    """(rows to drop, their keep-mask or None): non-finite xyz, or all three exactly zero.
+
+    The exact rule is `0 < |x| + |y| + |z| < inf` in float32 (NaN compares false). Most clouds
+    drop nothing, and three reductions prove that at about half the cost of the mask: when xyz
+    lie within +-1e38 (so finite, and their sum cannot overflow) and no x is exactly zero
+    (so no row is all zero), every row is kept.
+    """
+    xyz = cols[:3]
+    if xyz.shape[1] == 0:
+        return 0, None
+    lo, hi = xyz.min(), xyz.max()  # NaN propagates into both, failing the test
+    if -_SAFE < lo and hi < _SAFE and not (cols[0] == 0).any():
+        return 0, None
     with np.errstate(over="ignore", invalid="ignore"):
         s = np.abs(cols[0])
         s += np.abs(cols[1])
         s += np.abs(cols[2])
-        valid = (s > 0) & (s < np.inf)  # NaN compares false: drops NaN, inf and (0, 0, 0)
-    dropped = int(valid.size - np.count_nonzero(valid))
-    out = cols.T  # (N, C)
-    if dropped:
-        out = cols[:, valid].T
-    return out, tuple(out_names), dropped
+        valid = (s > 0) & (s < np.inf)
+    return int(valid.size - np.count_nonzero(valid)), valid
 
 
 _BLOCK_BYTES = 512 << 10  # of payload per block of column copies: well inside L2
+_LAYOUTS: dict = {}  # (dtype, what) -> `_layout` result
+_SAFE = np.float32(1e38)  # |x| + |y| + |z| of values inside +-_SAFE stays below float32 max

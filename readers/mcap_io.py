@@ -11,7 +11,8 @@
   are walked from the start (`readers/_mcap_recover.py`): chunks failing their CRC or their
   decompression are skipped and reported, a cut-off last chunk gives its complete messages,
   and messages outside chunks are read too. A switch in the middle of an iteration yields no
-  message twice (see `_iter_indexed`).
+  message twice (see `_iter_indexed`). A file cut short by another process while it is read
+  lands here too, scanned at its new size (`_shrank`); nothing is mapped, so no SIGBUS.
 
 Time ranges are half-open, `[start_ns, end_ns)`, as in mcap's `starting_at`/`ending_before`.
 """
@@ -197,8 +198,14 @@ class McapSource:
 
     def _run_scan(self) -> None:
         summary_schemas, summary_channels = self.schemas, self.channels
-        with open(self.path, "rb") as f:
-            self._scan = res = scan(f, self.size, self.health)
+        while True:  # short reads of a file cut while it is scanned: scan what is left
+            try:
+                with open(self.path, "rb") as f:
+                    self._scan = res = scan(f, self.size, self.health)
+                break
+            except _STOCK_ERRORS:
+                if not self._shrank():
+                    raise
         self.header = res.header or self.header
         self.schemas = {**summary_schemas, **res.schemas}
         self.channels = {**summary_channels, **res.channels}
@@ -258,24 +265,60 @@ class McapSource:
         except _STOCK_ERRORS as exc:
             self.health.problem(f"indexed reading failed ({exc}); switched to the recovery scan")
         self.mode = "scan"
+        self._shrank()
         if self._scan is None:
             self._run_scan()
         it = self._iter_scanned(topics, start_ns, end_ns, (last_t, n_at_t))
         yield from prefetch(it) if read_ahead else it
 
     def _iter_scanned(self, topics, start_ns, end_ns, resume):
+        """Scan-path messages after `resume` = (log time, messages yielded at it). A file cut
+        while read is scanned again at its new size and read on (each retry needs a shorter
+        file, so this ends); damage of any other kind propagates."""
+        last_t, n_at_t = resume if resume is not None and resume[0] is not None else (None, 0)
+        while True:
+            try:
+                for item in self._scan_pass(topics, start_ns, end_ns, last_t, n_at_t):
+                    t = item[2].log_time
+                    if t == last_t:
+                        n_at_t += 1
+                    else:
+                        last_t, n_at_t = t, 1
+                    yield item
+                self._shrank()  # a cut that merely hid the last chunks is reported too
+                return
+            except _STOCK_ERRORS:
+                if not self._shrank():
+                    raise
+                self._run_scan()
+
+    def _scan_pass(self, topics, start_ns, end_ns, last_t, skip):
         wanted = None if topics is None else \
             {cid for cid, ch in self.channels.items() if ch.topic in frozenset(topics)}
         with open(self.path, "rb") as f:
             it = merge_messages(f, self._scan.units, self.schemas, self.channels, wanted,
                                 start_ns, end_ns)
-            last_t, skip = resume if resume is not None and resume[0] is not None else (None, 0)
             for item in it:
                 t = item[2].log_time
                 if last_t is not None and (t < last_t or (t == last_t and skip > 0)):
                     skip -= t == last_t
                     continue
                 yield item
+
+    def _shrank(self) -> bool:
+        """Was the file cut since it was sized? Then say so in `health`, take the new size
+        and drop the (stale) scan. (A path gone since tells nothing: open files read on.)"""
+        try:
+            size = self.path.stat().st_size
+        except OSError:
+            return False
+        if size >= self.size:
+            return False
+        self.health.problem(f"the file shrank from {self.size} to {size} bytes while it was "
+                            f"being read (cut short by another process?); read as far as it "
+                            f"goes")
+        self.size, self._scan = size, None
+        return True
 
     # -- attachments, metadata, raw records --------------------------------------------------
     def iter_raw_records(self, expand_chunks: bool = True) -> Iterator[RawRecord]:

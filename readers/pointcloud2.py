@@ -22,6 +22,7 @@ datatype, row_step < width*point_step, len(data) != height*row_step, no x/y/z.
 
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 
@@ -137,7 +138,8 @@ def parse_pointcloud2(buf) -> PointCloud2Header:
     )
 
 
-def structured_dtype(fields, point_step: int, bigendian: bool) -> np.dtype:
+@functools.lru_cache(maxsize=64)  # a log's clouds share one layout; building it costs ~10 us
+def structured_dtype(fields: tuple[PointField, ...], point_step: int, bigendian: bool) -> np.dtype:
     """The numpy dtype of one point: fields at their offsets, itemsize = point_step."""
     order = ">" if bigendian else "<"
     packed = []

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import zstandard
 
-from readers._chunk_memory import BufferPool, DecompressError, FileMap, decompress_into
+from readers._chunk_memory import BufferPool, DecompressError, decompress_into
 
 MB = 1 << 20
 
@@ -65,17 +65,3 @@ def test_decompress_into_refuses_a_wrong_size(compression, damage):
         data = data[:len(data) // 2]
     with pytest.raises(DecompressError, match=compression):
         decompress_into(compression, data, np.empty(size, np.uint8), zstandard.ZstdDecompressor())
-
-
-def test_file_map_views_equal_the_file_and_stop_at_its_end(tmp_path):
-    """Views are the file's bytes in place; a range past the end is None (read instead)."""
-    path = tmp_path / "f.bin"
-    raw = np.random.default_rng(1).integers(0, 256, 3 * MB, dtype=np.uint8).tobytes()
-    path.write_bytes(raw)
-    with open(path, "rb") as f:
-        fmap = FileMap.open(f)
-        first = fmap.view(5, 1000)
-        later = fmap.view(2 * MB + 7, MB - 7)
-        assert fmap.view(3 * MB - 10, 11) is None
-    assert bytes(first) == raw[5:1005] and bytes(later) == raw[2 * MB + 7:]
-    assert first.readonly

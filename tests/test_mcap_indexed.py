@@ -97,14 +97,18 @@ def test_read_ahead_raises_a_damaged_chunk_in_order(tmp_path):
 
 
 @pytest.mark.parametrize("compression", list(Compression), ids=lambda c: c.name.lower())
-def test_views_without_a_file_map_read_the_same(tmp_path, monkeypatch, compression):
-    """Where the file cannot be mapped, views lie over chunks read into memory instead."""
-    import readers._mcap_indexed as indexed
+def test_views_from_a_file_object_without_a_descriptor_read_the_same(tmp_path, compression):
+    """A file object with no OS descriptor (here BytesIO) is read with seek + readinto and
+    gives the same messages, views included."""
+    import io
 
-    monkeypatch.setattr(indexed.FileMap, "open", classmethod(lambda cls, f: None))
+    from readers._mcap_indexed import iter_indexed
+
     path = tmp_path / "log.mcap"
     _write_log(path, compression)
     src = McapSource(path)
-    got = [_key(x) for x in src.iter_messages(view_topics=["/a", "/c"])]
+    views = frozenset(cid for cid, ch in src.channels.items() if ch.topic in ("/a", "/c"))
+    got = [_key(x) for x in iter_indexed(io.BytesIO(path.read_bytes()), src._chunk_indexes,
+                                         src.schemas, src.channels, None, None, None, views)]
     assert [(c, t, s, p, bytes(d)) for c, t, s, p, d in got] == \
         [_key(x) for x in src.iter_messages()]
