@@ -10,11 +10,11 @@ frames/s (`MotionStream.step` over the same sweeps, decoded beforehand), both at
 thread count, measured side by side in this run, alternating, over `--rounds`. Target >= 0.85.
 Every thread count in `--threads` is measured the same way, so the annotate frames/s at each
 shows which default is fastest end to end. Wall and process CPU time are both given, and the
-CPU that other processes used meanwhile (normal priority and niced, in cores): on a shared CPU
-that is what skews wall time.
+CPU that other processes used meanwhile (in cores; and the machine's niced CPU, this process's
+niced threads included): on a shared CPU that is what skews wall time.
 With the kernel's autogroup scheduling on (`/proc/sys/kernel/sched_autogroup_enabled`), a
 process's nice value only ranks it within its own session, so a nice-19 job started from another
-session still takes a full core beside the benchmark (the "niced cores" figure shows it).
+session still takes a full core beside the benchmark (the "niced" figure shows it).
 `--boost` runs this benchmark in a session of its own whose autogroup has nice -10 (root only),
 so that such a job yields to it, as a nice 19 is meant to.
 (b) Peak RSS of `annotate_log` in a fresh subprocess on a short and a long log: it must not grow
@@ -102,7 +102,10 @@ def _weights(args, work: Path, log: Path | None) -> Path:
 
 
 class _Others:
-    """CPU time other processes used while this one ran a timed block (from /proc/stat)."""
+    """CPU time other processes used while this one ran a timed block (from /proc/stat): all
+    of it, niced or not (`cores`), and the machine's niced CPU time (`nice_cores`), which
+    includes this process's own threads when annotate lowers its pipeline threads' priority
+    (torch on every core: `workbench._placement`)."""
 
     def __enter__(self) -> "_Others":
         self._t, self._busy = time.perf_counter(), self._stat()
@@ -112,7 +115,7 @@ class _Others:
     def __exit__(self, *exc) -> None:
         busy, nice = (b - a for b, a in zip(self._stat(), self._busy))
         wall = time.perf_counter() - self._t
-        self.cores = max(busy - (self._own() - self._self), 0.0) / wall
+        self.cores = max(busy + nice - (self._own() - self._self), 0.0) / wall
         self.nice_cores = nice / wall
 
     @staticmethod
@@ -130,7 +133,7 @@ class _Others:
         return r.ru_utime + r.ru_stime
 
     def __str__(self) -> str:
-        return f"others {self.cores:.2f} + {self.nice_cores:.2f} niced cores"
+        return f"others {self.cores:.2f} cores; niced {self.nice_cores:.2f} cores, own included"
 
 
 def _model_only(model: AMDNet, inputs: list) -> tuple[float, float, _Others]:

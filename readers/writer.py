@@ -6,6 +6,12 @@ file is removed, so a half-written log never sits at the final path.
 
 The records are written by `readers._mcap_write.ChunkedMcapWriter` (the file mcap's own
 `Writer` writes, plus a compression level, which mcap's lacks).
+
+Writeback (`_WritebackFile`): the temp file is opened without truncation (mkstemp made it
+empty) and the kernel is asked to start writing each 32 MB out as soon as it is written. With
+`open(tmp, "wb")` ext4 flushed the whole file at `close()` (its auto_da_alloc rule for
+truncated files: ~120 ms for a 250 MB output, in the writer's critical path); otherwise the
+final `fsync` would wait for all of it. Now the final fsync waits for the last stretch only.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from readers.ros2_msgdefs import msgdef
 from workbench.errors import ConfigError, OutputExistsError, WorkbenchError
 
 __all__ = ["Compression", "LogWriter", "atomic_path"]
+
+_WRITEBACK_BYTES = 32 * 1024 * 1024
 
 
 class Compression(enum.Enum):
@@ -86,6 +94,36 @@ class atomic_path:
             self.tmp.unlink(missing_ok=True)
 
 
+class _WritebackFile:
+    """A binary file opened for writing that starts the kernel's writeback of every
+    `_WRITEBACK_BYTES` written (`posix_fadvise(DONTNEED)`: asynchronous writeback of the dirty
+    pages of a range; pages still dirty stay cached). Only `write`, `flush`, `close` and
+    `fileno` are used by the MCAP writer."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "r+b")  # mkstemp's empty file; "wb" would truncate (see above)
+        self._written = self._started = 0
+
+    def write(self, data) -> int:
+        n = self._f.write(data)
+        self._written += n
+        if self._written - self._started >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
+            self._f.flush()
+            os.posix_fadvise(self._f.fileno(), self._started, self._written - self._started,
+                             os.POSIX_FADV_DONTNEED)
+            self._started = self._written
+        return n
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class LogWriter:
     """An MCAP writer with schema helpers for ROS 2 (cdr), protobuf and JSON channels.
 
@@ -99,6 +137,8 @@ class LogWriter:
     `compression_level`: the codec's level (zstd -131072..22, default 3: level 1 compresses
     ~1.8x faster for a ~6 % larger file; lz4 0..16, default 0, 3 and up is its slow HC mode);
     None is the codec's default. Not allowed with `Compression.NONE`.
+    `background`: chunks are compressed and written in a thread of their own (see
+    `ChunkedMcapWriter`); worth it where a core would otherwise wait for the compression.
     """
 
     def __init__(
@@ -113,6 +153,7 @@ class LogWriter:
         library: str = "",
         separate_large_bytes: int | None = None,
         compression_level: int | None = None,
+        background: bool = False,
     ) -> None:
         from workbench import __version__
 
@@ -129,6 +170,7 @@ class LogWriter:
         self.path = Path(path)
         self._compression = compression
         self._level = compression_level
+        self._background = background
         self._chunk_size = chunk_size
         self._profile = profile
         self._library = library or f"motion-workbench {__version__}"
@@ -147,9 +189,10 @@ class LogWriter:
     # -- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> "LogWriter":
         tmp = self._atomic.__enter__()
-        self._stream = open(tmp, "wb")
+        self._stream = _WritebackFile(tmp)
         self._writer = ChunkedMcapWriter(self._stream, chunk_size=self._chunk_size,
-                                         codec=self._compression.value, level=self._level)
+                                         codec=self._compression.value, level=self._level,
+                                         background=self._background)
         self._writer.start(profile=self._profile, library=self._library)
         return self
 
@@ -160,6 +203,7 @@ class LogWriter:
                     self._flush_lane(lane)
                 self.mcap.finish()
         finally:
+            self.mcap.close()  # its I/O thread, if any, before the file
             self._stream.close()
             self._atomic.__exit__(exc_type, exc, tb)
 

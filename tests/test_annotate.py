@@ -257,17 +257,87 @@ def test_ros2_encoding_decodes_with_mcap_ros2(tmp_path):
             np.testing.assert_allclose([m.scale.x, m.scale.y, m.scale.z], obj.size_m)
 
 
-def test_large_messages_never_share_chunks_and_compression_follows_input(tmp_path):
-    """Every output chunk holds only >= 64 KiB messages or only smaller ones; lz4 in, lz4 out."""
+def _raw_chunks(path) -> list[bytes]:
+    """Every chunk record of a file, bytes as stored (compressed data included)."""
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        return [data[ci.chunk_start_offset:ci.chunk_start_offset + ci.chunk_length]
+                for ci in make_reader(f).get_summary().chunk_indexes]
+
+
+def test_chunks_annotate_builds_never_mix_large_and_small_and_follow_input_compression(tmp_path):
+    """Every chunk annotate builds itself holds only >= 64 KiB messages or only smaller ones;
+    lz4 in, lz4 out. (The input's own chunks, copied whole, keep the input's layout.)"""
     src = _drive_log(tmp_path / "in.mcap", chunk_size=300_000)
     annotate_log(src, weights=_checkpoint(tmp_path),
                  config=AnnotateConfig(chunk_size_bytes=300_000))
-    chunks = _chunks(tmp_path / "in.motion.mcap")
-    assert len(chunks) >= 4 and {c for c, _ in chunks} == {"lz4"}
-    mixed = [sizes for _, sizes in chunks
-             if min(sizes) < 64 * 1024 <= max(sizes)]
+    out = tmp_path / "in.motion.mcap"
+    copied = set(_raw_chunks(src))
+    built = [c for c, raw in zip(_chunks(out), _raw_chunks(out)) if raw not in copied]
+    assert len(built) >= 4 and {c for c, _ in _chunks(out)} == {"lz4"}
+    mixed = [sizes for _, sizes in built if min(sizes) < 64 * 1024 <= max(sizes)]
     assert not mixed
-    assert any(min(s) >= 64 * 1024 for _, s in chunks) and any(max(s) < 64 * 1024 for _, s in chunks)
+    assert any(min(s) >= 64 * 1024 for _, s in built) and any(max(s) < 64 * 1024 for _, s in built)
+
+
+def test_input_chunks_are_copied_whole_with_their_ids(tmp_path):
+    """Each input chunk is in the output byte for byte, its channels keep their ids (the motion
+    channels come above them), and the stock reader finds every message once."""
+    src = _drive_log(tmp_path / "in.mcap", chunk_size=300_000, extras=True)
+    annotate_log(src, weights=_checkpoint(tmp_path))
+    out = tmp_path / "in.motion.mcap"
+    assert set(_raw_chunks(src)) <= set(_raw_chunks(out))
+    with open(src, "rb") as f:
+        before = {c.id: c.topic for c in make_reader(f).get_summary().channels.values()}
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    after = {c.id: c.topic for c in summary.channels.values()}
+    assert {i: t for i, t in after.items() if t not in MOTION} == before
+    assert min(i for i, t in after.items() if t in MOTION) > max(before)
+    assert _records(src)[0] == _records(out, drop_motion=True)[0]
+    assert summary.statistics.message_count == sum(_records(out)[0].values())
+
+
+def test_input_without_message_indexes_is_copied_message_by_message(tmp_path):
+    """An input whose chunks have no message indexes (so nothing tells which chunk a message
+    came from): no chunk is copied whole, and every message still arrives exactly once."""
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    indexed = _drive_log(tmp_path / "indexed.mcap", chunk_size=300_000)
+    src = tmp_path / "in.mcap"
+    with open(indexed, "rb") as f, open(src, "wb") as out:
+        reader = make_reader(f)
+        w = Writer(out, chunk_size=300_000, compression=CompressionType.LZ4,
+                   index_types=IndexType.ALL & ~IndexType.MESSAGE)  # chunk indexes only
+        w.start(profile="ros2", library="test")
+        ids = {}
+        for s in reader.get_summary().schemas.values():
+            ids[s.id] = w.register_schema(s.name, s.encoding, s.data)
+        chans = {c.id: w.register_channel(c.topic, c.message_encoding, ids.get(c.schema_id, 0),
+                                          dict(c.metadata))
+                 for c in reader.get_summary().channels.values()}
+        for _, c, m in reader.iter_messages(log_time_order=False):
+            w.add_message(chans[c.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    from readers.mcap_io import McapSource
+
+    assert McapSource(src).mode == "indexed"  # read through its chunk indexes all the same
+    annotate_log(src, weights=_checkpoint(tmp_path))
+    out = tmp_path / "in.motion.mcap"
+    assert not set(_raw_chunks(src)) & set(_raw_chunks(out))
+    assert _records(src)[0] == _records(out, drop_motion=True)[0]
+
+
+def test_another_output_compression_recompresses_the_input(tmp_path):
+    """compression=zstd for an lz4 input: no input chunk is copied, every chunk is zstd."""
+    src = _drive_log(tmp_path / "in.mcap", chunk_size=300_000)
+    annotate_log(src, weights=_checkpoint(tmp_path),
+                 config=AnnotateConfig(compression=Compression.ZSTD))
+    out = tmp_path / "in.motion.mcap"
+    assert not set(_raw_chunks(src)) & set(_raw_chunks(out))
+    with open(out, "rb") as f:
+        assert {ci.compression for ci in make_reader(f).get_summary().chunk_indexes} == {"zstd"}
+    assert _records(src)[0] == _records(out, drop_motion=True)[0]
 
 
 def test_truncated_log_is_annotated_as_far_as_it_can_be_read(tmp_path):
@@ -296,6 +366,33 @@ def test_corrupt_chunk_is_skipped_and_the_rest_annotated(tmp_path):
     summary, frames = _annotate(bad, _checkpoint(tmp_path))
     assert not summary.health_ok and "CRC" in summary.health
     assert 6 < summary.sweeps < 12
+
+
+def test_corrupt_chunk_output_holds_every_readable_message_once(tmp_path):
+    """A flipped byte in one chunk: the reader switches to the recovery scan mid-way (chunks
+    handed over before may have been copied whole), the damaged chunk is never copied, and the
+    output's input messages are exactly what the recovery scan reads, each once."""
+    from readers.mcap_io import McapSource
+
+    full = _drive_log(tmp_path / "full.mcap", n_sweeps=12, chunk_size=200_000)
+    chunk = McapSource(full).chunks[3]
+    data = bytearray(full.read_bytes())
+    data[chunk.offset + chunk.length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    summary, _ = _annotate(bad, _checkpoint(tmp_path))
+    readable = Counter((c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                       for _, c, m in McapSource(bad, recover=True).iter_messages())
+    out = tmp_path / "bad.motion.mcap"
+    assert _records(out, drop_motion=True)[0] == readable
+    assert summary.copied_messages == sum(readable.values())
+    assert bytes(data[chunk.offset:chunk.offset + chunk.length]) not in set(_raw_chunks(out))
+    # In one thread each message is written as it is read: the chunks before the damage were
+    # handed over on the indexed path, so they are copied whole.
+    _annotate(bad, _checkpoint(tmp_path), out=tmp_path / "inline.mcap", overwrite=True,
+              config=AnnotateConfig(pipelined=False))
+    assert _records(tmp_path / "inline.mcap", drop_motion=True)[0] == readable
+    assert set(_raw_chunks(full)[:2]) <= set(_raw_chunks(tmp_path / "inline.mcap"))
 
 
 def test_cli_exits_3_and_says_what_was_lost(tmp_path, monkeypatch, capsys):

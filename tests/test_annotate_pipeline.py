@@ -1,9 +1,12 @@
 """annotate's pipeline: the threaded stages change nothing in the output, the torch thread and
-zstd level options, the read-ahead stage, the zero-copy protobuf encoding of large messages."""
+zstd level options, the read-ahead stage, the zero-copy protobuf encoding of large messages,
+where the stage threads run (CPUs, priority)."""
 
 from __future__ import annotations
 
+import os
 import threading
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,10 +17,11 @@ from mcap.reader import make_reader
 
 from readers.writer import Compression
 from tests.test_annotate import _checkpoint, _drive_log, _records
-from workbench._write_behind import read_ahead
+from workbench._placement import ThreadPlacement
+from workbench._write_behind import WriteBehind, read_ahead
 from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
 from workbench.errors import ConfigError
-from workbench.outputs import _with_data
+from workbench.outputs import _point_records, _with_data
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -141,3 +145,97 @@ def test_large_message_parts_are_its_protobuf_serialisation(message, n):
     full.data = data.tobytes()
     parts = _with_data(message, data)
     assert b"".join(bytes(memoryview(p)) for p in parts) == full.SerializeToString()
+
+
+def test_read_ahead_and_write_behind_run_on_start_in_their_own_thread():
+    """`on_start` runs first in the producer thread (before any item) and in the writer thread."""
+    seen = []
+
+    def items():
+        seen.append(("item", threading.current_thread()))
+        yield 1
+
+    def started():
+        seen.append(("start", threading.current_thread()))
+
+    assert list(read_ahead(items(), on_start=started)) == [1]
+    assert [k for k, _ in seen] == ["start", "item"] and seen[0][1] is seen[1][1]
+    assert seen[0][1] is not threading.current_thread()
+    seen.clear()
+    behind = WriteBehind(on_start=started)
+    behind.submit(lambda: seen.append(("job", threading.current_thread())))
+    behind.close()
+    assert [k for k, _ in seen] == ["start", "job"] and seen[0][1] is seen[1][1]
+
+
+def test_placement_splits_the_cpus_and_restores_the_callers():
+    """With a CPU to spare the caller's thread runs on torch's share for the block, pipeline
+    threads on the rest; afterwards the caller has its CPUs back."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs at least 2 CPUs to split")
+    placement = ThreadPlacement(1)
+    assert placement.model == {cpus[0]} and placement.pipeline == set(cpus[1:])
+    seen = {}
+    with placement:
+        seen["caller"] = os.sched_getaffinity(0)
+        worker = threading.Thread(target=lambda: (placement.pipeline_thread(),
+                                                  seen.setdefault("pipe", os.sched_getaffinity(0))))
+        worker.start()
+        worker.join()
+    assert seen == {"caller": {cpus[0]}, "pipe": set(cpus[1:])}
+    assert os.sched_getaffinity(0) == set(cpus)
+
+
+def test_placement_without_a_spare_cpu_lowers_the_pipelines_priority_only():
+    """Torch on every CPU: nothing is pinned, pipeline threads get nice 19, the caller keeps
+    its priority; torch_threads=None (a batch worker) changes nothing at all."""
+    cpus = os.sched_getaffinity(0)
+    if len(cpus) < 2:
+        pytest.skip("a 1-CPU process is left alone")
+    placement = ThreadPlacement(len(cpus))
+    assert placement.model is None and placement.pipeline is None and placement.pipeline_nice == 19
+    nice, before = {}, os.getpriority(os.PRIO_PROCESS, 0)
+    behind = WriteBehind(on_start=placement.pipeline_thread)
+    behind.submit(lambda: nice.setdefault("pipe", os.getpriority(os.PRIO_PROCESS, 0)))
+    behind.close()
+    assert nice["pipe"] == 19 and os.getpriority(os.PRIO_PROCESS, 0) == before
+    untouched = ThreadPlacement(None)
+    assert not untouched.active and untouched.model is None and untouched.pipeline_nice is None
+
+
+def test_annotate_pins_its_threads_for_the_call_only(tmp_path):
+    """torch_threads=1 on a multi-CPU process: on_frame (the writer thread) runs on the
+    pipeline's CPUs, progress (the model's thread) on torch's; the caller's CPUs come back."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs at least 2 CPUs to split")
+    src = _drive_log(tmp_path / "in.mcap", n_sweeps=2)
+    writer, model = [], []
+    annotate_log(src, weights=_checkpoint(tmp_path), config=AnnotateConfig(torch_threads=1),
+                 on_frame=lambda s, f: writer.append(os.sched_getaffinity(0)),
+                 progress=lambda done, total: model.append(os.sched_getaffinity(0)))
+    assert writer == [set(cpus[1:])] * 2 and model == [{cpus[0]}] * 2
+    assert os.sched_getaffinity(0) == set(cpus)
+
+
+def test_point_records_are_the_same_from_any_memory_layout():
+    """/motion/points records built by whole-row copies (C-contiguous float32 points) equal
+    those built field by field (any other layout): input columns, vx, vy, dynamic."""
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(500, 5)).astype(np.float32)
+    frame = SimpleNamespace(point_velocity=rng.normal(size=(500, 2)).astype(np.float32),
+                            point_dynamic=rng.random(500) < 0.3)
+
+    class Sweep(SimpleNamespace):
+        fields = ("x", "y", "z", "intensity", "t")
+
+        def __len__(self):
+            return len(self.points)
+
+    fast = _point_records(Sweep(points=points), frame)
+    slow = _point_records(Sweep(points=np.asfortranarray(points)), frame)
+    assert fast.tobytes() == slow.tobytes()
+    np.testing.assert_array_equal(fast["z"], points[:, 2])
+    np.testing.assert_array_equal(fast["vy"], frame.point_velocity[:, 1])
+    np.testing.assert_array_equal(fast["dynamic"], frame.point_dynamic)

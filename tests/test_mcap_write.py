@@ -1,10 +1,12 @@
 """`readers._mcap_write.ChunkedMcapWriter` (what `LogWriter` writes with): the same file as mcap's
-own Writer, a compression level that takes effect, message data given as parts."""
+own Writer, a compression level that takes effect, message data given as parts, the background
+I/O thread, given ids and chunks copied whole from another file."""
 
 from __future__ import annotations
 
 import io
 import random
+import struct
 
 import numpy as np
 import pytest
@@ -101,3 +103,96 @@ def test_message_parts_are_written_as_their_concatenation(tmp_path):
                 w.write_raw(small, b"{}", 10 + k)
     assert (tmp_path / "parts.mcap").read_bytes() == (tmp_path / "joined.mcap").read_bytes()
     assert _messages(tmp_path / "parts.mcap")[0][4] == b"head" + big.tobytes() + b"tail"
+
+
+@pytest.mark.parametrize("codec", ["zstd", "lz4", ""])
+def test_background_writes_the_same_file(codec):
+    """With `background` (chunks compressed and written in a thread) the bytes are the same."""
+    fore, back = io.BytesIO(), io.BytesIO()
+    _fill(ChunkedMcapWriter(fore, chunk_size=1000, codec=codec))
+    _fill(ChunkedMcapWriter(back, chunk_size=1000, codec=codec, background=True))
+    assert back.getvalue() == fore.getvalue()
+
+
+def test_background_write_error_surfaces_in_the_caller():
+    """An error of the stream in the I/O thread is raised by a later call, not lost."""
+    class Failing(io.BytesIO):
+        def write(self, data):
+            if self.tell() > 2000:
+                raise OSError("disk full")
+            return super().write(data)
+
+    w = ChunkedMcapWriter(Failing(), chunk_size=500, codec="", background=True)
+    w.start()
+    cid = w.register_channel("/a", "json", 0)
+    with pytest.raises(OSError, match="disk full"):
+        for k in range(1000):
+            w.add_message(channel_id=cid, log_time=k, data=b"x" * 100, publish_time=k)
+        w.finish()
+    w.close()
+
+
+def test_given_ids_are_kept_and_new_ones_come_above_them():
+    """register_schema/channel with ids keep them; without, the next id is above the largest."""
+    w = ChunkedMcapWriter(io.BytesIO(), codec="")
+    w.start()
+    assert w.register_schema("S", "jsonschema", b"{}", schema_id=7) == 7
+    assert w.register_schema("T", "jsonschema", b"{}") == 8
+    assert w.register_channel("/a", "json", 7, channel_id=5) == 5
+    assert w.register_channel("/b", "json", 8) == 6
+    with pytest.raises(ValueError, match="taken"):
+        w.register_channel("/c", "json", 8, channel_id=5)
+
+
+def _chunk_records(path) -> list[tuple]:
+    """(chunk record bytes, message index bytes, ChunkIndex) of every chunk of a file."""
+    data = open(path, "rb").read()
+    with open(path, "rb") as f:
+        indexes = make_reader(f).get_summary().chunk_indexes
+    return [(data[ci.chunk_start_offset:ci.chunk_start_offset + ci.chunk_length],
+             data[ci.chunk_start_offset + ci.chunk_length:
+                  ci.chunk_start_offset + ci.chunk_length + ci.message_index_length], ci)
+            for ci in indexes]
+
+
+def test_copied_chunks_read_back_with_their_messages_indexes_and_statistics(tmp_path):
+    """Chunks copied with add_chunk into a new file (same channel ids, plus a new channel):
+    the stock reader finds every message through the indexes, and the statistics add up."""
+    src = tmp_path / "in.mcap"
+    with LogWriter(src, compression=Compression.ZSTD, chunk_size=2000) as w:
+        a, b = w.json_channel("/a", "A", {}), w.json_channel("/b", "B", {})
+        for k in range(60):
+            w.write_raw(a if k % 3 else b, b'{"k": %d}' % k, 1000 + k, sequence=k)
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    out = io.BytesIO()
+    w = ChunkedMcapWriter(out, chunk_size=2000, codec="zstd", background=True)
+    w.start()
+    for s in summary.schemas.values():
+        w.register_schema(s.name, s.encoding, s.data, schema_id=s.id)
+    for c in summary.channels.values():
+        w.register_channel(c.topic, c.message_encoding, c.schema_id, c.metadata, channel_id=c.id)
+    new = w.register_channel("/new", "json", 0)
+    w.add_message(channel_id=new, log_time=999, data=b"{}", publish_time=999)
+    for record, indexes, ci in _chunk_records(src):
+        at = {cid: off - ci.chunk_start_offset - ci.chunk_length
+              for cid, off in ci.message_index_offsets.items()}
+        counts = {cid: (struct.unpack_from("<I", indexes, o + 9 + 2)[0]) // 16
+                  for cid, o in at.items()}
+        w.add_chunk(record, indexes, start=ci.message_start_time, end=ci.message_end_time,
+                    compression=ci.compression, compressed_size=ci.compressed_size,
+                    uncompressed_size=ci.uncompressed_size, index_offsets=at, counts=counts)
+    w.finish()
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(out.getvalue())
+    got = _messages(copy)
+    assert sorted(got) == sorted([("/new", 999, 999, 0, b"{}")] + _messages(src))
+    with open(copy, "rb") as f:
+        reader = make_reader(f)
+        st = reader.get_summary().statistics
+        by_time = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
+    assert st.message_count == 61 and sum(st.channel_message_counts.values()) == 61
+    assert (st.message_start_time, st.message_end_time) == (999, 1059)
+    assert by_time == sorted(by_time) and len(by_time) == 61
+    originals = {r for r, _, _ in _chunk_records(src)}
+    assert originals <= {r for r, _, _ in _chunk_records(copy)}

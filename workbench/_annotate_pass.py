@@ -17,6 +17,7 @@ import numpy as np
 from readers import Sweep
 from readers.mcap_io import McapSource
 from readers.writer import LogWriter
+from workbench._chunk_copy import ChunkCopier
 from workbench._write_behind import WriteBehind, read_ahead
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
@@ -29,48 +30,66 @@ __all__ = ["AfterModel", "Copier", "annotate_records"]
 
 
 class Copier:
-    """Registers the input's schemas and channels in the output and copies records verbatim."""
+    """Registers the input's schemas and channels in the output and copies records verbatim.
 
-    def __init__(self, source: McapSource, w: LogWriter) -> None:
+    The output keeps the input's schema and channel ids, so that input chunks can be copied
+    whole (`workbench._chunk_copy`); `compression`: the output's when given explicitly (input
+    chunks compressed otherwise are not copied whole). A channel first met while reading
+    (damaged inputs) keeps its id when that is still free."""
+
+    def __init__(self, source: McapSource, w: LogWriter, *,
+                 compression: str | None = None) -> None:
         self.w = w
         self._schema_ids: dict[int, int] = {0: 0}
         for sid, s in sorted(source.schemas.items()):
-            self._schema_ids[sid] = w.mcap.register_schema(s.name, s.encoding, s.data)
+            self._schema_ids[sid] = w.mcap.register_schema(s.name, s.encoding, s.data,
+                                                           schema_id=sid)
         self._channel_ids: dict[int, int] = {}
         for cid, c in sorted(source.channels.items()):
             self._add_channel(c)
         self.messages = 0
+        self.chunks = ChunkCopier(source, w.mcap, compression)
 
     def _add_channel(self, c) -> int:
         if c.schema_id not in self._schema_ids:  # a channel whose schema the summary lacked
             self._schema_ids[c.schema_id] = 0
+        free = c.id not in self.w.mcap.channel_ids
         new = self.w.mcap.register_channel(c.topic, c.message_encoding,
-                                           self._schema_ids[c.schema_id], dict(c.metadata))
+                                           self._schema_ids[c.schema_id], dict(c.metadata),
+                                           channel_id=c.id if free else None)
         self._channel_ids[c.id] = new
         return new
 
     def message(self, schema, channel, message) -> None:
+        self.messages += 1
+        if self.chunks.take(channel.id, message.log_time):
+            return  # its chunk went into the output whole
         cid = self._channel_ids.get(channel.id)
         if cid is None:
             if schema is not None and channel.schema_id not in self._schema_ids:
+                free = channel.schema_id not in self.w.mcap.schema_ids
                 self._schema_ids[channel.schema_id] = self.w.mcap.register_schema(
-                    schema.name, schema.encoding, schema.data)
+                    schema.name, schema.encoding, schema.data,
+                    schema_id=channel.schema_id if free else None)
             cid = self._add_channel(channel)
         self.w.write_raw(cid, message.data, message.log_time, message.publish_time,
                          sequence=message.sequence)
-        self.messages += 1
+
+    def close(self) -> None:
+        self.chunks.close()
 
 
 def annotate_records(log, behind: WriteBehind, copier: Copier, after: "AfterModel", stream,
                      adapter: InputAdapter, pipelined: bool, summary, total: int | None,
-                     progress) -> None:
+                     progress, on_start=None) -> None:
     """Copy every record of `log` and run each sweep through `stream` (the model, in this
     thread) and `after`; the copies and `after` run in `behind`'s thread, in log order, and
     with `pipelined` the reading in a `read_ahead` thread. A stretch without sweeps is cut
-    into groups of `_GROUP_BYTES`."""
+    into groups of `_GROUP_BYTES`. `on_start`: called first in the reader thread
+    (`workbench._placement`)."""
     groups = _groups(log.records(), adapter)
     if pipelined:
-        groups = read_ahead(groups, depth=2, name="annotate-reader")
+        groups = read_ahead(groups, depth=2, name="annotate-reader", on_start=on_start)
 
     def write(records: list, sweep: Sweep | None = None, step=None) -> None:
         for record in records:

@@ -9,7 +9,9 @@ The pass runs in three concurrent stages (`workbench._annotate_pass`): reading a
 model, the model, and everything after it behind it. With torch on one thread
 (`torch_threads=1`, the CLI's default on a 2-core machine: the fastest end to end there, see
 bench/bench_annotate.py) the model has a core to itself and the rest of the pipeline runs on
-the other.
+the other: when `torch_threads` leaves CPUs free, the threads are pinned that way for the
+call, and when it takes them all the pipeline threads yield to the model
+(`workbench._placement`).
 
 Reset rule (the model's hidden state and the tracker start afresh): a time gap above
 `max_gap_ns`, time going backwards or repeating, and a sweep without a pose (skipped sweeps
@@ -31,6 +33,7 @@ from readers.mcap_io import McapSource
 from readers.writer import Compression, LogWriter
 from workbench import __version__
 from workbench._annotate_pass import AfterModel, Copier, annotate_records
+from workbench._placement import ThreadPlacement
 from workbench._write_behind import WriteBehind
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.frame import MotionFrame
@@ -164,6 +167,7 @@ def annotate_log(
             and config.end_s <= config.start_s):
         raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
     threads = _TorchThreads(config.torch_threads)
+    placement = ThreadPlacement(config.torch_threads if config.pipelined else None)
     source = McapSource(input_path)  # not MCAP, missing: fail before loading the model
     compression = config.compression or _input_compression(source)
     # Checks the output path and the compression level; the file is opened by `with` below.
@@ -172,7 +176,8 @@ def annotate_log(
                        else None,
                        profile=source.header.profile if source.header else "",
                        overwrite=overwrite, protect=(input_path,),
-                       separate_large_bytes=_LARGE_MESSAGE_BYTES)
+                       separate_large_bytes=_LARGE_MESSAGE_BYTES,
+                       background=config.pipelined)  # compression beside the writer thread
 
     model, weights_path, sha = _load_model(weights, config.device, model)
     if config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
@@ -203,19 +208,27 @@ def annotate_log(
         recorder.__enter__()
     ok = False
     try:
-        with threads, writer as w:
-            copier = Copier(source, w)
+        with threads, placement, writer as w:
+            # Input chunks are copied whole where the output's compression is the input's.
+            copier = Copier(source, w, compression=None if config.compression is None
+                            else config.compression.value)
             after = AfterModel(MotionChannelWriter(w, config.encoding, config.topics),
                                Tracker(config.tracker), grid, config.objects, summary, recorder,
                                on_frame)
-            behind = WriteBehind(enabled=config.pipelined, depth=3, name="annotate-writer")
+            on_start = placement.pipeline_thread if placement.active else None
+            behind = WriteBehind(enabled=config.pipelined, depth=3, name="annotate-writer",
+                                 on_start=on_start)
             try:
-                annotate_records(log, behind, copier, after, stream, adapter, config.pipelined,
-                                 summary, total, progress)
-            except BaseException:
-                behind.close(abort=True)
-                raise
-            behind.close()
+                try:
+                    annotate_records(log, behind, copier, after, stream, adapter,
+                                     config.pipelined, summary, total, progress,
+                                     on_start=on_start)
+                except BaseException:
+                    behind.close(abort=True)
+                    raise
+                behind.close()
+            finally:
+                copier.close()  # after the writer thread's last job
             problems = len(source.health.problems)
             for att in source.iter_attachments():
                 w.add_attachment(att.name, att.media_type, att.data, att.log_time, att.create_time)

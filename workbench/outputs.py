@@ -128,10 +128,23 @@ def _point_records(sweep: Sweep, frame: MotionFrame) -> np.ndarray:
     names = list(sweep.fields) + ["vx", "vy"]
     dt = np.dtype([(n, "<f4") for n in names] + [("dynamic", "u1")])
     rec = np.empty(len(sweep), dtype=dt)
+    points, velocity = sweep.points, frame.point_velocity
+    c = len(sweep.fields)
+    if (points.dtype == "<f4" and points.flags.c_contiguous and velocity.dtype == "<f4"
+            and velocity.flags.c_contiguous):
+        # Each point's input columns and its velocity are one run of bytes in both arrays, so
+        # they are copied as such (3 copies of whole rows, ~3x faster than 9 strided columns).
+        rows = rec.view(np.dtype({"names": ["points", "velocity", "dynamic"],
+                                  "formats": [f"V{4 * c}", "V8", "u1"],
+                                  "offsets": [0, 4 * c, 4 * c + 8], "itemsize": dt.itemsize}))
+        rows["points"] = points.view(f"V{4 * c}").reshape(-1)
+        rows["velocity"] = velocity.view("V8").reshape(-1)
+        rows["dynamic"] = frame.point_dynamic
+        return rec
     for k, n in enumerate(sweep.fields):
-        rec[n] = sweep.points[:, k]
-    rec["vx"] = frame.point_velocity[:, 0]
-    rec["vy"] = frame.point_velocity[:, 1]
+        rec[n] = points[:, k]
+    rec["vx"] = velocity[:, 0]
+    rec["vy"] = velocity[:, 1]
     rec["dynamic"] = frame.point_dynamic
     return rec
 
