@@ -67,9 +67,9 @@ def test_bad_zstd_level_is_a_config_error_and_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "tiny.safetensors"]
 
 
-def test_default_torch_threads_leaves_one_core_to_the_pipeline():
-    """All cores but one, at least one."""
-    assert [default_torch_threads(n) for n in (1, 2, 8)] == [1, 1, 7]
+def test_default_torch_threads_leaves_the_pipeline_its_cores():
+    """One core for the pipeline up to 7 cores, then a quarter of them, at most 3; torch at least 1."""
+    assert [default_torch_threads(n) for n in (1, 2, 4, 8, 16, 64)] == [1, 1, 3, 6, 13, 61]
 
 
 def test_zstd_level_applies_to_a_zstd_output(tmp_path):

@@ -7,8 +7,8 @@ the tracker, whose results are written as new channels (`workbench.outputs`).
 
 The pass runs in three concurrent stages (`workbench._annotate_pass`): reading ahead of the
 model, the model, and everything after it behind it. With torch on one thread
-(`torch_threads=1`, the CLI's default on a 2-core machine: the fastest end to end there, see
-bench/bench_annotate.py) the model has a core to itself and the rest of the pipeline runs on
+(`torch_threads=1`, the CLI's default on a 2-core machine: the one that holds up when other
+processes want a core, see `default_torch_threads`) the model has a core to itself and the rest of the pipeline runs on
 the other: when `torch_threads` leaves CPUs free, the threads are pinned that way for the
 call, and when it takes them all the pipeline threads yield to the model
 (`workbench._placement`).
@@ -101,12 +101,15 @@ class AnnotateSummary:
 
 
 def default_torch_threads(cores: int | None = None) -> int:
-    """torch threads for annotate on a machine with `cores` (default: this one's): all but one,
-    which the stages around the model use (reading, decoding, objects, encoding, compression).
-    So 1 on a 2-core machine, where it is the fastest end to end (bench/bench_annotate.py:
-    torch on 2 threads makes the model faster alone, but then it and the pipeline share cores)."""
+    """torch threads for annotate on a machine with `cores` (default: this one's): the rest go to
+    the stages around the model (reading and decoding, objects and encoding, compression and
+    writing: three busy threads, pinned to the CPUs torch leaves; see `workbench._placement`).
+    One core for them up to 7 cores, then a quarter of the cores, at most 3 (the three threads
+    could not use more). So 1 on a 2-core machine: there torch on 2 threads is ~10-15 % faster end
+    to end on an idle CPU, but collapses when any other process wants a core, while 1 thread
+    holds up (bench/bench_annotate.py). The split on large machines is not measured yet."""
     cores = cores or os.cpu_count() or 1
-    return max(1, cores - 1)
+    return max(1, cores - min(3, max(1, cores // 4)))
 
 
 def default_output_path(input_path: str | Path) -> Path:

@@ -71,7 +71,7 @@ def annotate_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1,
-                                          help="torch threads (default: all cores but one)."),
+                                          help="torch threads (default: all cores but 1-3, e.g. 1 of 2, 6 of 8)."),
     no_ego_motion: bool = typer.Option(False, "--no-ego-motion",
                                        help="Annotate a log without poses (identity warps)."),
     no_untwist: bool = typer.Option(False, "--no-untwist", help="Do not de-skew sweeps."),
