@@ -232,8 +232,13 @@ def _rss(args, work: Path) -> None:
     (b0, r0), (b1, r1) = rows
     slope = (r1["max_rss_kib"] - r0["max_rss_kib"]) * 1024 / (b1 - b0)  # bytes of RSS per log byte
     at_2gb = r1["max_rss_kib"] * 1024 + max(slope, 0.0) * (2e9 - b1)
-    print(f"RSS growth {slope * 1e3:.2f} MB per GB of log; a 2 GB log extrapolates to "
-          f"{at_2gb / 2**30:.2f} GiB peak RSS (target < 1.5 GB; not run here: disk and time)")
+    if b1 >= 2e9:
+        print(f"RSS growth {slope * 1e3:.2f} MB per GB of log; the {b1 / 1e9:.2f} GB log peaked at "
+              f"{r1['max_rss_kib'] * 1024 / 2**30:.2f} GiB RSS (target < 1.5 GB for 2 GB, measured)")
+    else:
+        print(f"RSS growth {slope * 1e3:.2f} MB per GB of log; a 2 GB log extrapolates to "
+              f"{at_2gb / 2**30:.2f} GiB peak RSS (target < 1.5 GB; extrapolated: pass "
+              f"--rss-long 1400 for a 2 GB log)")
 
 
 def _scheduling(boost: bool) -> None:
