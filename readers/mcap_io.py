@@ -68,6 +68,24 @@ class RawRecord:
         return parse_record(self.opcode, self.body)
 
 
+class _Position:
+    """Where a stream of messages stands in the total order both reading paths share: the last
+    log time yielded and how many messages at it (`passing` keeps it up to date, so it is right
+    even after the stream raised)."""
+
+    def __init__(self, last_t: int | None = None, n_at_t: int = 0) -> None:
+        self.last_t, self.n_at_t = last_t, n_at_t
+
+    def passing(self, items: Iterable) -> Iterator:
+        for item in items:
+            t = item[2].log_time
+            if t == self.last_t:
+                self.n_at_t += 1
+            else:
+                self.last_t, self.n_at_t = t, 1
+            yield item
+
+
 class McapSource:
     """An MCAP log on disk. Construction reads the footer, the summary and the chunk headers
     (or, on the scan path, the whole file once); it raises `NotMcapError` for a file that is not
@@ -250,17 +268,12 @@ class McapSource:
         # Both paths yield in the same total order (log time, chunk offset, place in chunk), so
         # after a failure the scan path resumes exactly after the last (log_time, n-th at that
         # time) pair the indexed path yielded: the failing chunk had not been opened before.
-        last_t, n_at_t = None, 0
+        at = _Position()
         try:
             with open(self.path, "rb", buffering=_BUFFER) as f:
-                for item in iter_indexed(f, self._chunk_indexes, self.schemas, self.channels,
-                                         topics, start_ns, end_ns, views, read_ahead):
-                    t = item[2].log_time
-                    if t == last_t:
-                        n_at_t += 1
-                    else:
-                        last_t, n_at_t = t, 1
-                    yield item
+                yield from at.passing(iter_indexed(f, self._chunk_indexes, self.schemas,
+                                                   self.channels, topics, start_ns, end_ns,
+                                                   views, read_ahead))
             return
         except _STOCK_ERRORS as exc:
             self.health.problem(f"indexed reading failed ({exc}); switched to the recovery scan")
@@ -268,23 +281,18 @@ class McapSource:
         self._shrank()
         if self._scan is None:
             self._run_scan()
-        it = self._iter_scanned(topics, start_ns, end_ns, (last_t, n_at_t))
+        it = self._iter_scanned(topics, start_ns, end_ns, (at.last_t, at.n_at_t))
         yield from prefetch(it) if read_ahead else it
 
     def _iter_scanned(self, topics, start_ns, end_ns, resume):
         """Scan-path messages after `resume` = (log time, messages yielded at it). A file cut
         while read is scanned again at its new size and read on (each retry needs a shorter
         file, so this ends); damage of any other kind propagates."""
-        last_t, n_at_t = resume if resume is not None and resume[0] is not None else (None, 0)
+        at = _Position(*resume) if resume is not None and resume[0] is not None else _Position()
         while True:
             try:
-                for item in self._scan_pass(topics, start_ns, end_ns, last_t, n_at_t):
-                    t = item[2].log_time
-                    if t == last_t:
-                        n_at_t += 1
-                    else:
-                        last_t, n_at_t = t, 1
-                    yield item
+                yield from at.passing(self._scan_pass(topics, start_ns, end_ns, at.last_t,
+                                                      at.n_at_t))
                 self._shrank()  # a cut that merely hid the last chunks is reported too
                 return
             except _STOCK_ERRORS:

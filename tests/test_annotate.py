@@ -353,8 +353,9 @@ def test_truncated_log_is_annotated_as_far_as_it_can_be_read(tmp_path):
     assert sum(n for (topic, *_), n in msgs.items() if topic == "/motion/points") == summary.sweeps
 
 
-def test_corrupt_chunk_is_skipped_and_the_rest_annotated(tmp_path):
-    """One flipped byte inside a chunk: that chunk is lost, every other sweep is annotated."""
+def _log_with_a_flipped_byte(tmp_path):
+    """A 12-sweep log with one byte flipped in the middle of its 4th chunk: (path, that chunk,
+    the damaged bytes)."""
     from readers.mcap_io import McapSource
 
     full = _drive_log(tmp_path / "full.mcap", n_sweeps=12, chunk_size=200_000)
@@ -363,6 +364,12 @@ def test_corrupt_chunk_is_skipped_and_the_rest_annotated(tmp_path):
     data[chunk.offset + chunk.length // 2] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
+    return bad, chunk, data
+
+
+def test_corrupt_chunk_is_skipped_and_the_rest_annotated(tmp_path):
+    """One flipped byte inside a chunk: that chunk is lost, every other sweep is annotated."""
+    bad, _, _ = _log_with_a_flipped_byte(tmp_path)
     summary, frames = _annotate(bad, _checkpoint(tmp_path))
     assert not summary.health_ok and "CRC" in summary.health
     assert 6 < summary.sweeps < 12
@@ -374,12 +381,7 @@ def test_corrupt_chunk_output_holds_every_readable_message_once(tmp_path):
     output's input messages are exactly what the recovery scan reads, each once."""
     from readers.mcap_io import McapSource
 
-    full = _drive_log(tmp_path / "full.mcap", n_sweeps=12, chunk_size=200_000)
-    chunk = McapSource(full).chunks[3]
-    data = bytearray(full.read_bytes())
-    data[chunk.offset + chunk.length // 2] ^= 0xFF
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    bad, chunk, data = _log_with_a_flipped_byte(tmp_path)
     summary, _ = _annotate(bad, _checkpoint(tmp_path))
     readable = Counter((c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
                        for _, c, m in McapSource(bad, recover=True).iter_messages())
@@ -392,7 +394,7 @@ def test_corrupt_chunk_output_holds_every_readable_message_once(tmp_path):
     _annotate(bad, _checkpoint(tmp_path), out=tmp_path / "inline.mcap", overwrite=True,
               config=AnnotateConfig(pipelined=False))
     assert _records(tmp_path / "inline.mcap", drop_motion=True)[0] == readable
-    assert set(_raw_chunks(full)[:2]) <= set(_raw_chunks(tmp_path / "inline.mcap"))
+    assert set(_raw_chunks(tmp_path / "full.mcap")[:2]) <= set(_raw_chunks(tmp_path / "inline.mcap"))
 
 
 def test_cli_exits_3_and_says_what_was_lost(tmp_path, monkeypatch, capsys):
