@@ -52,7 +52,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from readers._io_thread import IoThread
+from readers._io_thread import JobThread
 
 try:
     from isal.isal_zlib import crc32  # same signature as zlib.crc32
@@ -131,7 +131,7 @@ class ChunkedMcapWriter:
             raise ValueError(f"codec must be '', 'lz4' or 'zstd', got {codec!r}")
         self._stream = stream
         self._background = background
-        self._io: IoThread | None = None
+        self._io: JobThread | None = None
         self._pos = 0  # bytes written so far: record offsets for the indexes
         self._chunk_size = chunk_size
         self._codec = codec
@@ -228,7 +228,7 @@ class ChunkedMcapWriter:
             fn(*args)
             return
         if self._io is None:
-            self._io = IoThread()
+            self._io = JobThread(name="mcap-writer-io")
         self._io.submit(fn, *args)
 
     def _sync(self) -> None:
@@ -240,7 +240,7 @@ class ChunkedMcapWriter:
         """Stops the I/O thread, dropping the writes not yet done (`finish` first to keep them);
         idempotent. Call before closing the stream."""
         if self._io is not None:
-            self._io.stop()
+            self._io.close(abort=True)
             self._io = None
 
     def _write(self, data) -> None:

@@ -12,16 +12,14 @@ thread calls first.
 
 from __future__ import annotations
 
-import queue
-import threading
 from typing import Callable, Iterable, Iterator, TypeVar
 
+from readers._io_thread import JobThread
 from readers._prefetch import prefetch
 
 __all__ = ["WriteBehind", "read_ahead"]
 
 T = TypeVar("T")
-_STOP = None
 
 
 def read_ahead(items: Iterable[T], *, depth: int = 2, name: str = "read-ahead",
@@ -49,60 +47,5 @@ def read_ahead(items: Iterable[T], *, depth: int = 2, name: str = "read-ahead",
     return prefetch(started(), depth, name=name)
 
 
-class WriteBehind:
-    """`submit(fn, *args)` runs `fn(*args)` in a writer thread, in submission order.
-
-    A job's exception is re-raised in the caller at its next `submit` or at `close`; later jobs
-    are then dropped. `close()` waits for every job; `close(abort=True)` drops the queued ones.
-    With `enabled=False` jobs run at once, in the caller's thread. `on_start()`: called first
-    in the writer thread.
-    """
-
-    def __init__(self, *, depth: int = 16, enabled: bool = True, name: str = "write-behind",
-                 on_start: Callable[[], None] | None = None) -> None:
-        self._on_start = on_start
-        self._error: BaseException | None = None
-        self._abort = False
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True) if enabled else None
-        if self._thread is not None:
-            self._thread.start()
-
-    def submit(self, fn: Callable, *args) -> None:
-        if self._thread is None:
-            fn(*args)
-            return
-        self._raise()
-        self._queue.put((fn, args))
-
-    def close(self, *, abort: bool = False) -> None:
-        if self._thread is None:
-            return
-        self._abort = abort
-        self._queue.put(_STOP)
-        self._thread.join()
-        self._thread = None
-        if not abort:
-            self._raise()
-
-    def _run(self) -> None:
-        if self._on_start is not None:
-            try:
-                self._on_start()
-            except BaseException as e:  # handed to the producer, like a job's
-                self._error = e
-        while True:
-            job = self._queue.get()
-            if job is _STOP:
-                return
-            if self._error is not None or self._abort:
-                continue  # drain, so that a blocked submit() returns
-            fn, args = job
-            try:
-                fn(*args)
-            except BaseException as e:  # handed to the producer
-                self._error = e
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            raise self._error
+# The readers' job thread (the MCAP writer's background I/O uses it too): one implementation.
+WriteBehind = JobThread
