@@ -48,6 +48,11 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=250)
     parser.add_argument("--no-install", action="store_true",
                         help="do not copy the final model into workbench/weights/")
+    parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
+    parser.add_argument("--loss-sweeps", type=int, default=1,
+                        help="the loss covers the last K sweeps of each 5-sweep sequence")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="start a new run from this checkpoint (fine-tuning)")
     args = parser.parse_args()
 
     from workbench.model import ModelConfig, default_weights_path
@@ -55,12 +60,13 @@ def main() -> None:
 
     logs = simulate_logs(args.run / "logs", args.logs)
     lr_step = args.lr_step or max(1, round(args.steps * 70_000 / 400_000))
-    config = TrainConfig(steps=args.steps, lr_step_steps=lr_step, device=args.device,
-                         checkpoint_every_steps=args.checkpoint_every)
+    config = TrainConfig(steps=args.steps, lr=args.lr, lr_step_steps=lr_step, device=args.device,
+                         checkpoint_every_steps=args.checkpoint_every,
+                         loss_sweeps=args.loss_sweeps)
     # The simulator writes KITTI-like reflectance in [0, 1], hence intensity_scale 1.
-    model_config = ModelConfig(intensity_scale=1.0)
+    model_config = None if args.init else ModelConfig(intensity_scale=1.0)
     result = train(config, logs, args.run, model_config=model_config, resume=True,
-                   progress=True)
+                   progress=True, init_weights=args.init)
     print(f"step {result.steps}: last loss {result.last_loss:.4f}, "
           f"{result.seconds_per_step:.2f} s/step over this call", flush=True)
     if not args.no_install:

@@ -38,21 +38,28 @@ def test_odd_sized_crop_gives_grids_of_the_crop():
     assert out.velocity.shape[-2:] == (grid.H, grid.W) == (29, 26)
 
 
-def test_all_steps_returns_every_sweep():
-    """all_steps=True gives (B, T, ...) grids whose last step is the plain forward's output."""
+def test_steps_returns_the_last_sweeps():
+    """steps=k gives (B, k, ...) grids whose last step is the plain forward's output."""
     model = small_model()
     with torch.no_grad():
-        steps = model(*_batch(), all_steps=True)
+        every = model(*_batch(), steps=3)
+        two = model(*_batch(), steps=2)
         last = model(*_batch())
-    assert steps.velocity.shape == (2, 3, 2, SMALL_GRID.H, SMALL_GRID.W)
-    torch.testing.assert_close(steps.velocity[:, -1], last.velocity, atol=1e-5, rtol=1e-4)
-    torch.testing.assert_close(steps.seg_logit[:, -1], last.seg_logit, atol=1e-5, rtol=1e-4)
+    assert every.velocity.shape == (2, 3, 2, SMALL_GRID.H, SMALL_GRID.W)
+    assert two.seg_logit.shape == (2, 2, 1, SMALL_GRID.H, SMALL_GRID.W)
+    torch.testing.assert_close(every.velocity[:, -1], last.velocity, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(every.seg_logit[:, -1], last.seg_logit, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(two.velocity, every.velocity[:, 1:], atol=1e-5, rtol=1e-4)
+    # The first step has no history: its grids differ from the last one's.
+    assert not torch.allclose(every.velocity[:, 0], every.velocity[:, -1])
 
 
-def test_all_steps_needs_a_recurrent_variant():
-    """all_steps on the 3Dconv variant is a typed error."""
+def test_steps_needs_a_recurrent_variant_and_a_valid_count():
+    """steps on the 3Dconv variant, or beyond the sequence, is a typed error."""
     with pytest.raises(InputError, match="recurrent"):
-        small_model(Variant.CONV3D)(*_batch(), all_steps=True)
+        small_model(Variant.CONV3D)(*_batch(), steps=2)
+    with pytest.raises(InputError, match=r"steps must be in \[1, 3\]"):
+        small_model()(*_batch(), steps=4)
 
 
 def test_odometry_changes_the_rnn_output_and_no_odo_ignores_it():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -355,3 +356,98 @@ def test_reading_only_the_crop_disc_gives_the_same_batch(tiny_log, tmp_path) -> 
         np.testing.assert_array_equal(getattr(full.labels, name).numpy(),
                                       getattr(part.labels, name).numpy())
     assert full.labels.known.sum() > 0
+
+
+def test_labels_of_several_sweeps_are_each_sweeps_own(tiny_log, tmp_path) -> None:
+    """With label_sweeps=3 a sample carries the boxes and movers of its last 3 sweeps, and the
+    batch holds each sweep's labels rasterised from that sweep's own boxes and points, in the
+    order (sequence, sweep) of `AMDNet.forward(..., steps=3)` flattened."""
+    from workbench.train.dataset import CacheSpec, LogCache, TrainingSet, cache_log
+
+    cache = LogCache(cache_log(tiny_log, tmp_path, CacheSpec(max_radius_m=30.0)))
+    s = cache.sample(8, 5, label_sweeps=3)
+    assert s.label_sweeps == 3 and [t for t, _, _ in s.step_labels()] == [2, 3, 4]
+    for (t, boxes, ignore), sweep in zip(s.step_labels(), (6, 7, 8)):
+        np.testing.assert_array_equal(boxes.center, cache.boxes(sweep).center)
+        assert ignore is not None and ignore.sum() == 300  # car + dog points of that sweep
+    # The car moves 0.4 m a sweep towards the ego (which drives 0.5 m a sweep the other way).
+    xs = [b.center[0, 0] for _, b, _ in s.step_labels()]
+    np.testing.assert_allclose(np.diff(xs), -0.9, atol=0.05)
+
+    grid = GridConfig.square(12.0)
+    other = cache.sample(10, 5, label_sweeps=3)
+    batch = make_batch([s, other], grid)
+    assert batch.label_sweeps == 3 and tuple(batch.labels.known.shape) == (6, grid.H, grid.W)
+    for b, sample in enumerate((s, other)):
+        for i, (t, boxes, ignore) in enumerate(sample.step_labels()):
+            ref = rasterize_labels(grid, boxes, sample.points[t][:, :3], ignore_points=ignore)
+            np.testing.assert_array_equal(batch.labels.known[b * 3 + i].numpy(), ref.known)
+            np.testing.assert_array_equal(batch.labels.velocity[b * 3 + i].numpy(), ref.velocity)
+    # Consecutive sweeps' labels differ (the car moved): not one sweep's labels copied.
+    assert not np.array_equal(batch.labels.known[0].numpy(), batch.labels.known[2].numpy())
+    # Mixing label counts in one batch is refused.
+    with pytest.raises(ValueError, match="labelled"):
+        make_batch([s, cache.sample(10, 5)], grid)
+    # Windows need every labelled sweep to have labels.
+    assert len(TrainingSet([cache], 5, label_sweeps=4)) == len(cache.sequence_ends(5))
+
+
+def test_unlabelled_sweeps_are_no_loss_windows() -> None:
+    """sequence_ends with label_sweeps=k drops windows whose last k sweeps are not all labelled."""
+    from workbench.train.dataset import LogCache
+
+    cache = LogCache.__new__(LogCache)
+    cache.t_ns = np.arange(10) * PERIOD_NS
+    cache.labelled = np.ones(10, bool)
+    cache.labelled[6] = False
+    assert list(cache.sequence_ends(3)) == [2, 3, 4, 5, 7, 8, 9]
+    assert list(cache.sequence_ends(3, label_sweeps=2)) == [2, 3, 4, 5, 8, 9]
+    assert list(cache.sequence_ends(3, label_sweeps=3)) == [2, 3, 4, 5, 9]
+
+
+def test_training_with_a_loss_on_several_sweeps(tiny_log, tmp_path) -> None:
+    """loss_sweeps=3 trains (finite losses that fall on a fixed batch); a non-recurrent variant or
+    loss_sweeps above num_sweeps is a config error."""
+    from workbench.errors import ConfigError
+    from workbench.model import Variant
+    from workbench.train import TrainConfig, train
+
+    cfg = TrainConfig(steps=30, batch_size=2, crop_m=8.0, lr=3e-3, fixed_batch=True,
+                      checkpoint_every_steps=100, mover_crop_prob=1.0, seed=1, num_threads=1,
+                      loss_sweeps=3, cache_dir=str(tmp_path / "cache"))
+    r = train(cfg, [tiny_log], tmp_path / "run", model_config=_tiny_model(), progress=False)
+    losses = [h["loss"] for h in r.history]
+    assert all(np.isfinite(losses)) and np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3])
+    with pytest.raises(ConfigError, match="recurrent"):
+        conv = dataclasses.replace(_tiny_model(), variant=Variant.CONV3D)
+        train(TrainConfig(steps=1, batch_size=1, crop_m=8.0, loss_sweeps=2, num_threads=1),
+              [tiny_log], tmp_path / "conv", model_config=conv, progress=False)
+    with pytest.raises(ConfigError, match="loss_sweeps"):
+        TrainConfig(num_sweeps=3, loss_sweeps=4)
+
+
+def test_fine_tuning_starts_from_the_given_weights(tiny_log, tmp_path) -> None:
+    """init_weights: step 1 of a new run starts from that checkpoint (its loss equals the loss of
+    step 1 of the run that continues from it), and the run records where it came from."""
+    import torch
+
+    from workbench.model import load_checkpoint
+    from workbench.train import TrainConfig, train
+
+    kw = dict(batch_size=1, crop_m=8.0, checkpoint_every_steps=100, seed=4, num_threads=1,
+              cache_dir=str(tmp_path / "cache"))
+    base = train(TrainConfig(steps=3, **kw), [tiny_log], tmp_path / "base",
+                 model_config=_tiny_model(), progress=False)
+    tuned = train(TrainConfig(steps=2, **kw), [tiny_log], tmp_path / "tuned",
+                  init_weights=base.final_checkpoint, progress=False)
+    fresh = train(TrainConfig(steps=2, **kw), [tiny_log], tmp_path / "fresh",
+                  model_config=_tiny_model(), progress=False)
+    # Same sampling (seed, step), different starting weights: only the init explains the gap.
+    assert tuned.history[0]["loss"] != pytest.approx(fresh.history[0]["loss"], rel=1e-3)
+    model, meta = load_checkpoint(tuned.final_checkpoint)
+    assert meta["init_weights"] == base.final_checkpoint.name
+    assert model.config == load_checkpoint(base.final_checkpoint)[0].config
+    start, _ = load_checkpoint(base.final_checkpoint)
+    moved = any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(),
+                                                      start.state_dict().values()))
+    assert moved  # and it trained from there

@@ -158,6 +158,12 @@ def train_cmd(
         None, "--intensity-scale",
         help="Raw intensity divided by this is the model input (default: ModelConfig's; 1 suits "
              "[0, 1] reflectance as the simulator writes, 255 8-bit). A resumed run keeps its value."),
+    loss_sweeps: int = typer.Option(
+        1, "--loss-sweeps",
+        help="The loss covers the last K sweeps of each sequence, each against its own labels "
+             "(1: the last only; sweeps - 1: every sweep with a history). Recurrent variants."),
+    init: Optional[Path] = typer.Option(
+        None, "--init", help="Start a new run from this checkpoint (fine-tuning); its config wins."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -170,11 +176,17 @@ def train_cmd(
         lr_step_steps=lr_step, lr_gamma=lr_gamma, device=device, seed=seed,
         label_source=parse_enum(LabelSource, label_source, "label source"),
         checkpoint_every_steps=checkpoint_every,
-        cache_dir=None if cache_dir is None else str(cache_dir),
+        cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
     )
-    model_config = (ModelConfig() if intensity_scale is None
-                    else ModelConfig(intensity_scale=intensity_scale))
-    r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet)
+    if init is not None:
+        model_config = None  # the checkpoint's
+        if intensity_scale is not None:
+            raise typer.BadParameter("--intensity-scale comes from the --init checkpoint")
+    else:
+        model_config = (ModelConfig() if intensity_scale is None
+                        else ModelConfig(intensity_scale=intensity_scale))
+    r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet,
+              init_weights=init)
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
 

@@ -36,8 +36,8 @@ class AMDNetOutput(NamedTuple):
     """The grids of the last sweep, in its sensor frame (`workbench.grid` axes).
 
     `velocity` (B, 2, H, W) raw (unmasked) vx, vy in m/s; `seg_logit` (B, 1, H, W) dynamic logit.
-    With `forward(..., all_steps=True)` (RNN variants) every sweep has its grids:
-    `velocity` (B, T, 2, H, W), `seg_logit` (B, T, 1, H, W), each step in its own sweep's frame.
+    With `forward(..., steps=k)` (RNN variants) each of the last k sweeps has its grids:
+    `velocity` (B, k, 2, H, W), `seg_logit` (B, k, 1, H, W), each step in its own sweep's frame.
     """
 
     velocity: torch.Tensor
@@ -111,20 +111,23 @@ class AMDNet(nn.Module):
 
     # ---- training / batch forward ------------------------------------------------------------
     def forward(self, points: list[torch.Tensor], batch_index: list[torch.Tensor],
-                world_from_sensor: torch.Tensor, grid: GridConfig, *, all_steps: bool = False) -> AMDNetOutput:
+                world_from_sensor: torch.Tensor, grid: GridConfig, *, steps: int | None = None) -> AMDNetOutput:
         """Run a batch of B sequences of T sweeps and return the grids of the last sweep.
 
         `points[t]` (N_t, C) float32 in `config.point_features` order (raw intensity);
         `batch_index[t]` (N_t,) int64 in [0, B); `world_from_sensor` (B, T, 4, 4) float64 poses of
         each sweep (the model computes `curr_from_prev` itself); `grid` this batch's extent, with
-        the model's cells and layers. `all_steps=True` (RNN variants only) returns every step's
-        grids, (B, T, ...), for a loss on every sweep.
+        the model's cells and layers. `steps=k` (RNN variants only, 1 <= k <= T) returns the
+        grids of the last k sweeps, (B, k, ...), for a loss on several steps of a sequence.
         """
         B, T = self._check_inputs(points, batch_index, world_from_sensor, grid)
         poses = world_from_sensor.detach().to("cpu", torch.float64).numpy()  # (B, T, 4, 4)
         variant = self.config.variant
-        if all_steps and not variant.is_recurrent:
-            raise InputError(f"all_steps=True needs a recurrent variant, got {variant.value}")
+        if steps is not None:
+            if not variant.is_recurrent:
+                raise InputError(f"steps={steps} needs a recurrent variant, got {variant.value}")
+            if not 1 <= steps <= T:
+                raise InputError(f"steps must be in [1, {T}] for {T} sweeps, got {steps}")
         if variant is Variant.PCT:
             # Move every sweep's cloud into the last sweep's frame before the VFE.
             last_from_t = torch.from_numpy(curr_from_prev(poses, poses[:, -1:]))  # (B, T, 4, 4)
@@ -136,10 +139,10 @@ class AMDNet(nn.Module):
             for t in range(T):
                 hidden = self.cell_step(x[t], hidden, cfp[:, t - 1] if t > 0 else None, grid)
                 states.append(hidden)
-            if not all_steps:
+            if steps is None:
                 return self.decode(hidden)
-            out = self.decode(torch.cat(states, dim=0))  # (T*B, ...)
-            return AMDNetOutput(*(y.view(T, B, *y.shape[1:]).transpose(0, 1) for y in out))  # (B, T, ...)
+            out = self.decode(torch.cat(states[T - steps:], dim=0))  # (steps*B, ...)
+            return AMDNetOutput(*(y.view(steps, B, *y.shape[1:]).transpose(0, 1) for y in out))
         frames = list(x.unbind(0))
         if variant is Variant.CONV3D:
             last_from_t = torch.from_numpy(curr_from_prev(poses, poses[:, -1:]))  # (B, T, 4, 4)

@@ -30,18 +30,36 @@ class SequenceSample:
     points: T arrays (N_t, C) float32 in each sweep's sensor frame (x, y, z first);
     world_from_sensor (T, 4, 4) float64; boxes: the last sweep's label boxes (its sensor frame);
     ignore_points (N_last,) bool or None: last-sweep points of movers no label covers.
+    earlier_boxes / earlier_ignore: the same for the k sweeps before the last one (oldest
+    first, each in its own sensor frame) when a loss covers several steps; empty otherwise.
     """
 
     points: tuple[np.ndarray, ...]
     world_from_sensor: np.ndarray
     boxes: LabelBoxes
     ignore_points: np.ndarray | None = None
+    earlier_boxes: tuple[LabelBoxes, ...] = ()
+    earlier_ignore: tuple[np.ndarray | None, ...] = ()
 
     def __post_init__(self) -> None:
         T = len(self.points)
         assert self.world_from_sensor.shape == (T, 4, 4), (self.world_from_sensor.shape, T)
-        if self.ignore_points is not None:
-            assert self.ignore_points.shape == (self.points[-1].shape[0],)
+        k = len(self.earlier_boxes)
+        assert len(self.earlier_ignore) == k < T, (k, len(self.earlier_ignore), T)
+        for ign, p in zip((*self.earlier_ignore, self.ignore_points), self.points[T - 1 - k:]):
+            assert ign is None or ign.shape == (p.shape[0],), (ign.shape, p.shape)
+
+    @property
+    def label_sweeps(self) -> int:
+        """How many of the last sweeps carry labels (1 + len(earlier_boxes))."""
+        return 1 + len(self.earlier_boxes)
+
+    def step_labels(self) -> list[tuple[int, LabelBoxes, np.ndarray | None]]:
+        """(sweep index, boxes, ignore_points) of every labelled sweep, oldest first."""
+        T, k = len(self.points), len(self.earlier_boxes)
+        boxes = (*self.earlier_boxes, self.boxes)
+        ignore = (*self.earlier_ignore, self.ignore_points)
+        return [(T - 1 - k + i, b, ign) for i, (b, ign) in enumerate(zip(boxes, ignore))]
 
 
 def similarity(rotation_rad: float, scale: float) -> np.ndarray:
@@ -68,7 +86,9 @@ def augment_sequence(sample: SequenceSample, rotation_rad: float, scale: float) 
     poses = world_scale @ sample.world_from_sensor @ m_inv  # (T, 4, 4)
 
     boxes = augment_boxes(sample.boxes, rotation_rad, scale)
-    return replace(sample, points=tuple(points), world_from_sensor=poses, boxes=boxes)
+    earlier = tuple(augment_boxes(b, rotation_rad, scale) for b in sample.earlier_boxes)
+    return replace(sample, points=tuple(points), world_from_sensor=poses, boxes=boxes,
+                   earlier_boxes=earlier)
 
 
 def augment_boxes(boxes: LabelBoxes, rotation_rad: float, scale: float) -> LabelBoxes:

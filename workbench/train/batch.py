@@ -25,7 +25,9 @@ class Batch:
     """Model inputs and targets for B sequences of T sweeps.
 
     points[t] (N_t, C) float32 and batch_index[t] (N_t,) int64: sweep t of every sequence;
-    world_from_sensor (B, T, 4, 4) float64; grid: the crop; labels: the last sweep's (B, ...).
+    world_from_sensor (B, T, 4, 4) float64; grid: the crop; labels: those of the last
+    `label_sweeps` sweeps of each sequence, (B * label_sweeps, ...) with sequence b's sweeps at
+    b * label_sweeps + i, oldest first (the order of `AMDNet.forward(..., steps=k)` flattened).
     """
 
     points: list[torch.Tensor]
@@ -33,6 +35,7 @@ class Batch:
     world_from_sensor: torch.Tensor
     grid: GridConfig
     labels: Labels
+    label_sweeps: int = 1
 
     def to(self, device: torch.device | str) -> "Batch":
         lab = self.labels
@@ -43,6 +46,7 @@ class Batch:
             grid=self.grid,
             labels=Labels(lab.velocity.to(device), lab.known.to(device), lab.dynamic.to(device),
                           lab.ignore.to(device)),
+            label_sweeps=self.label_sweeps,
         )
 
 
@@ -74,27 +78,27 @@ def choose_crop(rng: np.random.Generator, grid: GridConfig, crop_m: float,
 
 def make_batch(samples: list[SequenceSample], grid: GridConfig, *,
                dynamic_threshold_mps: float = DYNAMIC_THRESHOLD_MPS) -> Batch:
-    """Crop every sweep to `grid` (x, y only: the voxeliser owns the z layers) and label the
-    last sweep of each sample."""
-    T = len(samples[0].points)
-    if any(len(s.points) != T for s in samples):
-        raise ValueError(f"all samples need {T} sweeps, got {[len(s.points) for s in samples]}")
-    points, batch_index = [], []
+    """Crop every sweep to `grid` (x, y only: the voxeliser owns the z layers) and label each
+    sample's labelled sweeps (the last one, or the last `label_sweeps`: all samples alike)."""
+    T, k = len(samples[0].points), samples[0].label_sweeps
+    if any(len(s.points) != T or s.label_sweeps != k for s in samples):
+        raise ValueError(f"all samples need {T} sweeps with {k} labelled, got "
+                         f"{[(len(s.points), s.label_sweeps) for s in samples]}")
+    inside = [[_inside(grid, p) for p in s.points] for s in samples]
+    points = [torch.from_numpy(np.concatenate([s.points[t][m[t]] for s, m in zip(samples, inside)]))
+              for t in range(T)]
+    batch_index = [torch.from_numpy(np.concatenate(
+        [np.full(int(m[t].sum()), b, np.int64) for b, m in enumerate(inside)])) for t in range(T)]
     labels = []
-    for t in range(T):
-        per_t, idx_t = [], []
-        for b, s in enumerate(samples):
-            p = s.points[t]
-            inside = ((p[:, 0] >= grid.x_min_m) & (p[:, 0] < grid.x_max_m)
-                      & (p[:, 1] >= grid.y_min_m) & (p[:, 1] < grid.y_max_m))
-            per_t.append(p[inside])
-            idx_t.append(np.full(int(inside.sum()), b, np.int64))
-            if t == T - 1:
-                ign = None if s.ignore_points is None else s.ignore_points[inside]
-                labels.append(rasterize_labels(grid, s.boxes, p[inside, :3],
-                                               dynamic_threshold_mps=dynamic_threshold_mps,
-                                               ignore_points=ign))
-        points.append(torch.from_numpy(np.concatenate(per_t)))
-        batch_index.append(torch.from_numpy(np.concatenate(idx_t)))
+    for s, m in zip(samples, inside):
+        for t, boxes, ignore in s.step_labels():
+            labels.append(rasterize_labels(grid, boxes, s.points[t][m[t], :3],
+                                           dynamic_threshold_mps=dynamic_threshold_mps,
+                                           ignore_points=None if ignore is None else ignore[m[t]]))
     poses = torch.from_numpy(np.stack([s.world_from_sensor for s in samples]))  # (B, T, 4, 4)
-    return Batch(points, batch_index, poses, grid, Labels.stack(labels))
+    return Batch(points, batch_index, poses, grid, Labels.stack(labels), label_sweeps=k)
+
+
+def _inside(grid: GridConfig, p: np.ndarray) -> np.ndarray:
+    return ((p[:, 0] >= grid.x_min_m) & (p[:, 0] < grid.x_max_m)
+            & (p[:, 1] >= grid.y_min_m) & (p[:, 1] < grid.y_max_m))

@@ -235,9 +235,10 @@ class LogCache:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def sequence_ends(self, T: int, max_gap_factor: float = 1.5) -> np.ndarray:
+    def sequence_ends(self, T: int, max_gap_factor: float = 1.5, label_sweeps: int = 1
+                      ) -> np.ndarray:
         """Sweep indices e such that sweeps e-T+1..e are consecutive (no gap longer than
-        max_gap_factor x the median period) and sweep e has labels."""
+        max_gap_factor x the median period) and sweeps e-label_sweeps+1..e have labels."""
         if len(self.t_ns) < T:
             return np.zeros(0, np.int64)
         dt = np.diff(self.t_ns)
@@ -246,7 +247,10 @@ class LogCache:
         bad = np.concatenate([[0], np.cumsum(~ok)])
         ends = np.arange(T - 1, len(self.t_ns))
         consecutive = bad[ends] - bad[ends - (T - 1)] == 0
-        return ends[consecutive & self.labelled[ends]]
+        labelled = np.ones(len(ends), bool)
+        for back in range(min(label_sweeps, T)):
+            labelled &= self.labelled[ends - back]
+        return ends[consecutive & labelled]
 
     def _rows(self, s: int, disc: tuple[float, float, float] | None) -> np.ndarray:
         """Point indices of sweep s, all of them or those within the disc (x, y, radius) m."""
@@ -273,25 +277,33 @@ class LogCache:
                           yaw=bx["box_yaw"][a:b], velocity=bx["box_velocity"][a:b],
                           yaw_rate=bx["box_yaw_rate"][a:b])
 
-    def sample(self, end: int, T: int, disc: tuple[float, float, float] | None = None
-               ) -> SequenceSample:
-        """The T sweeps ending at `end`, with the last one's boxes and mover flags; points only
-        within `disc` (x, y, radius in m, the same in every sweep's own frame) when given."""
+    def sample(self, end: int, T: int, disc: tuple[float, float, float] | None = None,
+               label_sweeps: int = 1) -> SequenceSample:
+        """The T sweeps ending at `end`, with the boxes and mover flags of the last
+        `label_sweeps` of them; points only within `disc` (x, y, radius in m, the same in every
+        sweep's own frame) when given."""
         idx = range(end - T + 1, end + 1)
-        mover = np.asarray(self._mover[self._rows(end, disc)]).astype(bool)
+
+        def movers(s: int) -> np.ndarray | None:
+            mover = np.asarray(self._mover[self._rows(s, disc)]).astype(bool)
+            return mover if mover.any() else None
+
+        earlier = range(end - min(label_sweeps, T) + 1, end)
         return SequenceSample(points=tuple(self.points(s, disc) for s in idx),
                               world_from_sensor=self.world_from_sensor[list(idx)].copy(),
-                              boxes=self.boxes(end),
-                              ignore_points=mover if mover.any() else None)
+                              boxes=self.boxes(end), ignore_points=movers(end),
+                              earlier_boxes=tuple(self.boxes(s) for s in earlier),
+                              earlier_ignore=tuple(movers(s) for s in earlier))
 
 
 class TrainingSet:
     """Every valid T-sweep window of a set of cached logs, sampled uniformly."""
 
-    def __init__(self, caches: list[LogCache], T: int) -> None:
+    def __init__(self, caches: list[LogCache], T: int, label_sweeps: int = 1) -> None:
         self.caches = caches
         self.T = T
-        ends = [c.sequence_ends(T) for c in caches]
+        self.label_sweeps = label_sweeps
+        ends = [c.sequence_ends(T, label_sweeps=label_sweeps) for c in caches]
         self._windows = np.concatenate(
             [np.stack([np.full(len(e), k), e], axis=1) for k, e in enumerate(ends)]
             or [np.zeros((0, 2), np.int64)]).astype(np.int64)
@@ -308,4 +320,5 @@ class TrainingSet:
         return [(self.caches[k], int(e)) for k, e in picks]
 
     def sample(self, rng: np.random.Generator, n: int) -> list[SequenceSample]:
-        return [cache.sample(end, self.T) for cache, end in self.pick(rng, n)]
+        return [cache.sample(end, self.T, label_sweeps=self.label_sweeps)
+                for cache, end in self.pick(rng, n)]

@@ -43,6 +43,10 @@ class TrainConfig:
     the large early gradients of the beta = 100 BCE. `fixed_batch` trains on the batch of step 0
     at every step (overfitting one batch: a debugging and test mode).
     `cache_dir`: where logs are preprocessed (default `<out_dir>/cache`).
+    `loss_sweeps`: the loss covers the last k sweeps of each sequence (1: the last one only;
+    `num_sweeps - 1`: every sweep with a history), each step against its own sweep's labels, so
+    that the model also learns what it must say after 2, 3, ... sweeps (a log's start, and the
+    Argoverse 2 pair). Only for recurrent variants when above 1.
     """
 
     steps: int = 400_000
@@ -71,6 +75,7 @@ class TrainConfig:
     fixed_batch: bool = False
     cache_dir: str | None = None
     num_threads: int = 0  # 0 = torch's default
+    loss_sweeps: int = 1
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
@@ -83,6 +88,9 @@ class TrainConfig:
             raise ConfigError("checkpoint_every_steps and lr_step_steps must be >= 1")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"device must be cpu, cuda or cuda:N, got {self.device!r}")
+        if not 1 <= self.loss_sweeps <= self.num_sweeps:
+            raise ConfigError(f"loss_sweeps must be in [1, num_sweeps={self.num_sweeps}], got "
+                              f"{self.loss_sweeps}")
         if not isinstance(self.label_source, LabelSource):
             raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
 
@@ -121,7 +129,8 @@ def _batch(data: TrainingSet, grid, config: TrainConfig, step: int) -> Batch:
     for (cache, end), (theta, scale) in zip(picks, augs):
         # The crop's circumscribed disc, taken back through M^-1 into the unaugmented frame.
         c = similarity(-theta, 1.0 / scale)[:3, :3] @ centre
-        raw = cache.sample(end, data.T, disc=(float(c[0]), float(c[1]), reach / scale))
+        raw = cache.sample(end, data.T, disc=(float(c[0]), float(c[1]), reach / scale),
+                           label_sweeps=config.loss_sweeps)
         samples.append(augment_sequence(raw, theta, scale))
     return make_batch(samples, crop, dynamic_threshold_mps=config.dynamic_threshold_mps)
 
@@ -140,7 +149,7 @@ def _load_data(config: TrainConfig, model_config, logs: list[Path], out_dir: Pat
     )
     cache_dir = Path(config.cache_dir) if config.cache_dir else out_dir / "cache"
     caches = [LogCache(cache_log(p, cache_dir, spec)) for p in logs]
-    return TrainingSet(caches, config.num_sweeps)
+    return TrainingSet(caches, config.num_sweeps, label_sweeps=config.loss_sweeps)
 
 
 def _read_log(path: Path, upto_step: int) -> list[dict]:
@@ -157,12 +166,15 @@ def _read_log(path: Path, upto_step: int) -> list[dict]:
 
 
 def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.PathLike, *,
-          model_config=None, resume: bool = False, progress: bool = True) -> TrainResult:
+          model_config=None, resume: bool = False, progress: bool = True,
+          init_weights: str | os.PathLike | None = None) -> TrainResult:
     """Train AMDNet on `logs` (MCAP with label boxes) into `out_dir` and return the result.
 
     `model_config`: the network to build (default `ModelConfig()`); on `resume` the network comes
     from the latest checkpoint and a different `model_config` is an error. Without `resume` an
-    `out_dir` that already holds a run raises `OutputExistsError`.
+    `out_dir` that already holds a run raises `OutputExistsError`. `init_weights`: a checkpoint
+    that a new run starts from (fine-tuning; its config is the network's; ignored once the run
+    has a checkpoint of its own, so a resumed fine-tune continues where it stopped).
     """
     from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
     from workbench.model.loss import amdnet_loss
@@ -177,13 +189,14 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     try:
-        return _train(config, logs, out_dir, model_config, resume, progress)
+        return _train(config, logs, out_dir, model_config, resume, progress,
+                      None if init_weights is None else Path(init_weights))
     finally:
         torch.set_num_threads(previous_threads)  # a library call leaves the process as it was
 
 
 def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, resume: bool,
-           progress: bool) -> TrainResult:
+           progress: bool, init_weights: Path | None) -> TrainResult:
     from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
     from workbench.model.loss import amdnet_loss
 
@@ -193,8 +206,8 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
     if state is not None and not resume:
         raise OutputExistsError(f"{out_dir} already holds a run (step {state.step}); pass "
                                 "resume=True (--resume) to continue it or choose another folder")
-    if state is not None:
-        model, _ = load_checkpoint(state.model)
+    if state is not None or init_weights is not None:
+        model, _ = load_checkpoint(state.model if state is not None else init_weights)
         if model_config is not None and model_config != model.config:
             ours, theirs = model_config.to_dict(), model.config.to_dict()
             diff = {k: (theirs[k], ours[k]) for k in ours if ours[k] != theirs[k]}
@@ -205,6 +218,9 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
         torch.manual_seed(config.seed)  # the initial weights are part of the run's seed
         model = AMDNet(model_config or ModelConfig())
     model_config = model.config
+    if config.loss_sweeps > 1 and not model_config.variant.is_recurrent:
+        raise ConfigError(f"loss_sweeps={config.loss_sweeps} needs a recurrent variant, got "
+                          f"{model_config.variant.value}")
     model.to(device).train()
 
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -228,13 +244,15 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
     data = _load_data(config, model_config, logs, out_dir)
     meta = {"train_config": json.dumps(config.to_dict(), sort_keys=True),
             "logs": json.dumps([p.name for p in logs])}
+    if init_weights is not None:
+        meta["init_weights"] = init_weights.name
     history: list[dict] = []
     t0 = time.perf_counter()
     with _progress(progress, start, config.steps) as advance, open(log_path, "a") as log_file:
         for step in range(start + 1, config.steps + 1):
             torch.manual_seed(config.seed * 1_000_003 + step)
             batch = _batch(data, model_config.grid, config, step).to(device)
-            out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
+            out = _forward(model, batch)
             parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta)
             optimizer.zero_grad(set_to_none=True)
             parts.total.backward()
@@ -261,6 +279,15 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
         steps=final_step, final_checkpoint=final, loss_log=log_path,
         last_loss=history[-1]["loss"] if history else float("nan"), seconds=seconds,
         seconds_per_step=seconds / n if n else float("nan"), resumed_from=start, history=history)
+
+
+def _forward(model, batch: Batch):
+    """The model's grids for the batch's labelled sweeps, in `batch.labels`' order."""
+    if batch.label_sweeps == 1:
+        return model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
+    out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid,
+                steps=batch.label_sweeps)  # (B, k, ...)
+    return type(out)(*(y.flatten(0, 1) for y in out))  # (B * k, ...)
 
 
 class _progress:
