@@ -59,7 +59,14 @@ def prefetch(items: Iterable[T], depth: int = 4, *, name: str = "readers-prefetc
     thread.start()
     try:
         while True:
-            item = q.get()
+            try:
+                item = q.get(timeout=0.5)
+            except queue.Empty:
+                if thread.is_alive() or not q.empty():
+                    continue
+                # Only a thread killed outside `run` (its own errors are handed over) gets here.
+                raise RuntimeError(f"the {name} thread stopped without handing over its items "
+                                   "or an error") from None
             if item is _END:
                 return
             if isinstance(item, _Raised):

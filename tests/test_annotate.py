@@ -340,6 +340,28 @@ def test_another_output_compression_recompresses_the_input(tmp_path):
     assert _records(src)[0] == _records(out, drop_motion=True)[0]
 
 
+def test_cli_compression_option(tmp_path):
+    """`annotate --compression none` on an lz4 input writes uncompressed chunks holding every
+    input message; an unknown value is a usage error naming the choices."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    src = _drive_log(tmp_path / "in.mcap", n_sweeps=3)
+    out = tmp_path / "out.mcap"
+    weights = str(_checkpoint(tmp_path))
+    r = CliRunner().invoke(app, ["annotate", str(src), "-o", str(out), "--weights", weights,
+                                 "--compression", "none", "--quiet"])
+    assert r.exit_code == 0, r.output
+    with open(out, "rb") as f:
+        assert {ci.compression for ci in make_reader(f).get_summary().chunk_indexes} == {""}
+    assert _records(src)[0] == _records(out, drop_motion=True)[0]
+    bad = CliRunner().invoke(app, ["annotate", str(src), "-o", str(tmp_path / "x.mcap"),
+                                   "--weights", weights, "--compression", "brotli"])
+    assert bad.exit_code == 2 and "input, none, lz4, zstd" in bad.output
+    assert not (tmp_path / "x.mcap").exists()
+
+
 def test_truncated_log_is_annotated_as_far_as_it_can_be_read(tmp_path):
     """A log cut mid-way: the readable sweeps are annotated and the summary says it was damaged."""
     full = _drive_log(tmp_path / "full.mcap", n_sweeps=12, chunk_size=200_000)

@@ -75,6 +75,11 @@ def annotate_cmd(
     no_ego_motion: bool = typer.Option(False, "--no-ego-motion",
                                        help="Annotate a log without poses (identity warps)."),
     no_untwist: bool = typer.Option(False, "--no-untwist", help="Do not de-skew sweeps."),
+    compression: str = typer.Option(
+        "input", "--compression",
+        help="Output chunks: input (the input's: its chunks are copied whole), none, lz4 or "
+             "zstd (a compression other than the input's rewrites every message into new "
+             "chunks, large messages apart from small ones)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     json_summary: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -87,13 +92,20 @@ def annotate_cmd(
     from workbench.outputs import Encoding
     from workbench.progress import annotate_progress, print_annotate_summary
 
+    from readers.writer import Compression
+
     try:
         enc = Encoding(encoding)
     except ValueError:
         raise typer.BadParameter(f"--encoding must be foxglove or ros2, got {encoding!r}")
+    choices = {"input": None, "none": Compression.NONE, "lz4": Compression.LZ4,
+               "zstd": Compression.ZSTD}
+    if compression not in choices:
+        raise typer.BadParameter(f"--compression must be one of {', '.join(choices)}, got "
+                                 f"{compression!r}")
     config = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, start_s=start,
                             end_s=end, untwist=not no_untwist, no_ego_motion=no_ego_motion,
-                            encoding=enc, device=device,
+                            encoding=enc, device=device, compression=choices[compression],
                             torch_threads=threads or default_torch_threads())
     with annotate_progress(enabled=not quiet and not json_summary) as progress:
         summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
