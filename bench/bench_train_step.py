@@ -1,7 +1,7 @@
 """Seconds per training step of the lean AMDNet-RNN on this CPU (batch 4 x 5 sweeps, 32 m crops).
 
     .venv/bin/python bench/bench_train_step.py [--threads 2] [--steps 8] [--batch 4] [--crop-m 32]
-        [--log SIM_OR_USER_LOG.mcap]
+        [--log SIM_OR_USER_LOG.mcap [--loss-sweeps K]]
 
 Input: with `--log`, real training batches (log cache, augmentation, crops, labels) from that
 log; else the KITTI odometry sweeps in ../shared/data (about 124k points each; poses: a straight
@@ -9,6 +9,8 @@ log; else the KITTI odometry sweeps in ../shared/data (about 124k points each; p
 printed ratio is data preparation (numpy: augment, crop, labels) over the optimiser step (torch:
 forward, backward, Adam), measured side by side on the same batches: it shows whether the data
 pipeline can keep up. Figures are medians over the timed steps after two warm-up steps.
+`--loss-sweeps K` (with `--log`): the loss on the last K sweeps of each sequence, as
+`TrainConfig.loss_sweeps` trains (K labelled sweeps to build, K steps through the heads).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from workbench.model.loss import amdnet_loss
 from workbench.train import TrainConfig
 from workbench.train.augment import SequenceSample, augment_sequence, random_augmentation
 from workbench.train.batch import choose_crop, make_batch
+from workbench.train.loop import _forward
 
 KITTI = (Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-odometry-00" / "sequences"
          / "00" / "velodyne")
@@ -53,10 +56,13 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--crop-m", type=float, default=32.0)
     ap.add_argument("--log", type=Path, default=None)
+    ap.add_argument("--loss-sweeps", type=int, default=1)
     args = ap.parse_args()
+    if args.loss_sweeps != 1 and args.log is None:
+        raise SystemExit("--loss-sweeps needs --log (the KITTI sweeps carry one label)")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = TrainConfig(batch_size=args.batch, crop_m=args.crop_m)
+    cfg = TrainConfig(batch_size=args.batch, crop_m=args.crop_m, loss_sweeps=args.loss_sweeps)
     model_cfg = ModelConfig(intensity_scale=1.0)
     model = AMDNet(model_cfg).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -85,8 +91,7 @@ def main() -> None:
         t0, c0 = time.perf_counter(), time.process_time()
         batch = make(i + 1)
         t1 = time.perf_counter()
-        out = model(batch.points, batch.batch_index, batch.world_from_sensor, batch.grid)
-        loss = amdnet_loss(out, batch.labels).total
+        loss = amdnet_loss(_forward(model, batch), batch.labels).total
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -97,7 +102,8 @@ def main() -> None:
             cpu.append(c2 - c0)
             n_pts.append(sum(len(p) for p in batch.points) / (args.batch * len(batch.points)))
     p, s = statistics.median(prep), statistics.median(step)
-    print(f"{source}, batch {args.batch} x {cfg.num_sweeps} sweeps, {cfg.crop_m:g} m crops "
+    print(f"{source}, batch {args.batch} x {cfg.num_sweeps} sweeps (loss on the last "
+          f"{cfg.loss_sweeps}), {cfg.crop_m:g} m crops "
           f"({batch.grid.H}x{batch.grid.W} cells), {statistics.mean(n_pts):.0f} points/sweep in the crop, "
           f"{args.threads} threads")
     print(f"data prep {p:.3f} s   optimiser step {s:.3f} s   total {p + s:.3f} s/step")

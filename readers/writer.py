@@ -30,7 +30,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 
 from readers._mcap_write import CODECS, ChunkedMcapWriter, nbytes
 from readers.ros2_msgdefs import msgdef
-from workbench.errors import ConfigError, OutputExistsError, WorkbenchError
+from workbench.errors import ConfigError, OutputExistsError, OutputWriteError, WorkbenchError
 
 __all__ = ["Compression", "LogWriter", "atomic_path"]
 
@@ -87,11 +87,21 @@ class atomic_path:
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self.tmp is not None
         if exc_type is None:
-            with open(self.tmp, "rb+") as f:
-                os.fsync(f.fileno())
-            os.replace(self.tmp, self.final)
-        else:
-            self.tmp.unlink(missing_ok=True)
+            try:
+                with open(self.tmp, "rb+") as f:
+                    os.fsync(f.fileno())  # ENOSPC may only show here (delayed allocation)
+                os.replace(self.tmp, self.final)
+                return
+            except OSError as e:
+                self.tmp.unlink(missing_ok=True)
+                raise write_error(self.final, e) from e
+        self.tmp.unlink(missing_ok=True)
+
+
+def write_error(final: Path, e: OSError) -> OutputWriteError:
+    """The typed error for an OSError of writing the output `final` (disk full, quota, EFBIG)."""
+    return OutputWriteError(f"writing {final} failed: {e.strerror or e}; the partial output was "
+                            "removed, nothing was written there")
 
 
 class _WritebackFile:
@@ -100,28 +110,38 @@ class _WritebackFile:
     pages of a range; pages still dirty stay cached). Only `write`, `flush`, `close` and
     `fileno` are used by the MCAP writer."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, final: Path) -> None:
         self._f = open(path, "r+b")  # mkstemp's empty file; "wb" would truncate (see above)
+        self._final = final  # named in errors: the temp file is an implementation detail
         self._written = self._started = 0
 
     def write(self, data) -> int:
-        n = self._f.write(data)
-        self._written += n
-        if self._written - self._started >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
-            self._f.flush()
-            os.posix_fadvise(self._f.fileno(), self._started, self._written - self._started,
-                             os.POSIX_FADV_DONTNEED)
-            self._started = self._written
+        try:
+            n = self._f.write(data)
+            self._written += n
+            if self._written - self._started >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
+                self._f.flush()
+                os.posix_fadvise(self._f.fileno(), self._started, self._written - self._started,
+                                 os.POSIX_FADV_DONTNEED)
+                self._started = self._written
+        except OSError as e:
+            raise write_error(self._final, e) from e
         return n
 
     def flush(self) -> None:
-        self._f.flush()
+        try:
+            self._f.flush()
+        except OSError as e:
+            raise write_error(self._final, e) from e
 
     def fileno(self) -> int:
         return self._f.fileno()
 
     def close(self) -> None:
-        self._f.close()
+        try:
+            self._f.close()
+        except OSError as e:
+            raise write_error(self._final, e) from e
 
 
 class LogWriter:
@@ -189,7 +209,7 @@ class LogWriter:
     # -- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> "LogWriter":
         tmp = self._atomic.__enter__()
-        self._stream = _WritebackFile(tmp)
+        self._stream = _WritebackFile(tmp, self.path)
         self._writer = ChunkedMcapWriter(self._stream, chunk_size=self._chunk_size,
                                          codec=self._compression.value, level=self._level,
                                          background=self._background)
@@ -197,15 +217,25 @@ class LogWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        failure = exc  # the first error decides: the file becomes the output only without one
         try:
             if exc_type is None:
                 for lane in list(self._lanes):
                     self._flush_lane(lane)
-                self.mcap.finish()
+                self.mcap.finish()  # the summary and footer: a full disk may show only here
+        except BaseException as e:
+            failure = e
+            raise
         finally:
-            self.mcap.close()  # its I/O thread, if any, before the file
-            self._stream.close()
-            self._atomic.__exit__(exc_type, exc, tb)
+            try:
+                self.mcap.close()  # its I/O thread, if any, before the file
+                self._stream.close()  # the last buffered bytes reach the file here
+            except BaseException as e:
+                if failure is None:
+                    failure = e
+                    raise
+            finally:
+                self._atomic.__exit__(None if failure is None else type(failure), failure, None)
 
     @property
     def mcap(self) -> ChunkedMcapWriter:

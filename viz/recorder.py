@@ -8,6 +8,7 @@ overwrite the log's own `log_time`.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import uuid
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ import rerun.blueprint as rrb
 from readers.sweep import Sweep
 from readers.writer import atomic_path
 from viz import log as vlog
-from workbench.errors import InputError
+from workbench.errors import InputError, OutputWriteError
 from workbench.frame import MotionFrame
 
 __all__ = ["Recorder", "VizConfig", "default_blueprint"]
@@ -166,10 +167,19 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self.rec.flush()
-        if self._atomic is not None:
+        if self._atomic is None:
+            self.rec.flush()
+            return
+        try:
+            self.rec.flush()
             self.rec.disconnect()  # finishes the file sink (footer) before the rename
-            self._atomic.__exit__(None, None, None)
+        except RuntimeError as e:  # rerun's file writer died (disk full, ...): no rename
+            with contextlib.suppress(RuntimeError):
+                self.rec.disconnect()
+            self._atomic.__exit__(type(e), e, None)
+            raise OutputWriteError(f"writing {self._atomic.final} failed: {e} (is the disk "
+                                   "full?); the partial recording was removed") from e
+        self._atomic.__exit__(None, None, None)
 
     def __enter__(self) -> "Recorder":
         return self
@@ -180,7 +190,8 @@ class Recorder:
             return
         self._closed = True
         if self._atomic is not None:
-            self.rec.disconnect()
+            with contextlib.suppress(RuntimeError):  # the error being raised says more
+                self.rec.disconnect()
             self._atomic.__exit__(exc_type, exc, tb)
 
 

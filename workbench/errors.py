@@ -44,6 +44,11 @@ class TransientError(WorkbenchError):
     """May succeed when retried (I/O, throttling)."""
 
 
+class OutputWriteError(TransientError):
+    """Writing an output failed (disk full, file too large, I/O error); the partial output was
+    removed and nothing was written at the output path."""
+
+
 class NotMcapError(DeterministicError):
     """The file is not an MCAP log at all (bad magic)."""
 
