@@ -314,6 +314,29 @@ def test_cli_train_runs_and_resumes(tiny_log, tmp_path) -> None:
     assert "step 2" in again.output and (tmp_path / "run" / "final.safetensors").is_file()
 
 
+def test_cli_train_fine_tunes_with_a_loss_on_several_sweeps(tiny_log, tmp_path) -> None:
+    """`workbench train --init CKPT --loss-sweeps 2` starts from CKPT's network; asking for
+    --intensity-scale with --init is a usage error (the checkpoint's value wins)."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+    from workbench.model import load_checkpoint
+
+    args = ["train", str(tiny_log), "--batch", "1", "--sweeps", "3", "--crop-m", "8",
+            "--steps", "1", "--quiet", "--intensity-scale", "255"]
+    base = CliRunner().invoke(app, args + ["--out", str(tmp_path / "base")])
+    assert base.exit_code == 0, base.output
+    ckpt = tmp_path / "base" / "final.safetensors"
+    tuned = CliRunner().invoke(app, args[:-2] + ["--out", str(tmp_path / "tuned"), "--init",
+                                                 str(ckpt), "--loss-sweeps", "2"])
+    assert tuned.exit_code == 0, tuned.output
+    model, meta = load_checkpoint(tmp_path / "tuned" / "final.safetensors")
+    assert model.config.intensity_scale == 255 and meta["init_weights"] == ckpt.name
+    assert json.loads(meta["train_config"])["loss_sweeps"] == 2
+    clash = CliRunner().invoke(app, args + ["--out", str(tmp_path / "x"), "--init", str(ckpt)])
+    assert clash.exit_code == 2 and "--intensity-scale" in clash.output
+
+
 def test_training_on_a_simulated_log(tmp_path) -> None:
     """The simulator's `train` preset log (short, coarse sensor) caches, labels and trains."""
     from workbench.sim import preset_config, sensor_preset, simulate_log
