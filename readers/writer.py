@@ -16,6 +16,7 @@ final `fsync` would wait for all of it. Now the final fsync waits for the last s
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
 import os
@@ -116,7 +117,7 @@ class _WritebackFile:
         self._written = self._started = 0
 
     def write(self, data) -> int:
-        try:
+        with self._as_write_error():
             n = self._f.write(data)
             self._written += n
             if self._written - self._started >= _WRITEBACK_BYTES and hasattr(os, "posix_fadvise"):
@@ -124,22 +125,23 @@ class _WritebackFile:
                 os.posix_fadvise(self._f.fileno(), self._started, self._written - self._started,
                                  os.POSIX_FADV_DONTNEED)
                 self._started = self._written
-        except OSError as e:
-            raise write_error(self._final, e) from e
         return n
 
     def flush(self) -> None:
-        try:
+        with self._as_write_error():
             self._f.flush()
-        except OSError as e:
-            raise write_error(self._final, e) from e
 
     def fileno(self) -> int:
         return self._f.fileno()
 
     def close(self) -> None:
-        try:
+        with self._as_write_error():
             self._f.close()
+
+    @contextlib.contextmanager
+    def _as_write_error(self):
+        try:
+            yield
         except OSError as e:
             raise write_error(self._final, e) from e
 

@@ -450,8 +450,8 @@ def test_training_with_a_loss_on_several_sweeps(tiny_log, tmp_path) -> None:
 
 
 def test_fine_tuning_starts_from_the_given_weights(tiny_log, tmp_path) -> None:
-    """init_weights: step 1 of a new run starts from that checkpoint (its loss equals the loss of
-    step 1 of the run that continues from it), and the run records where it came from."""
+    """init_weights: a new run starts from that checkpoint (its first loss differs from a fresh
+    run's on the same batch), keeps its config, trains on, and records where it came from."""
     import torch
 
     from workbench.model import load_checkpoint

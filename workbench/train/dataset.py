@@ -266,7 +266,9 @@ class LogCache:
     def points(self, s: int, disc: tuple[float, float, float] | None = None) -> np.ndarray:
         """(N, C) float32 points of sweep s in its sensor frame, columns in `meta["fields"]`;
         only those within `disc` (x, y, radius in m) when given."""
-        rows = self._rows(s, disc)
+        return self._points_at(self._rows(s, disc))
+
+    def _points_at(self, rows: np.ndarray) -> np.ndarray:
         xyz = self._xyz[rows].astype(np.float32) * np.float32(XYZ_STEP_M)
         return np.concatenate([xyz, np.asarray(self._feat[rows])], axis=1)
 
@@ -283,13 +285,14 @@ class LogCache:
         `label_sweeps` of them; points only within `disc` (x, y, radius in m, the same in every
         sweep's own frame) when given."""
         idx = range(end - T + 1, end + 1)
+        rows = {s: self._rows(s, disc) for s in idx}  # once a sweep: points and movers share it
 
         def movers(s: int) -> np.ndarray | None:
-            mover = np.asarray(self._mover[self._rows(s, disc)]).astype(bool)
+            mover = np.asarray(self._mover[rows[s]]).astype(bool)
             return mover if mover.any() else None
 
         earlier = range(end - min(label_sweeps, T) + 1, end)
-        return SequenceSample(points=tuple(self.points(s, disc) for s in idx),
+        return SequenceSample(points=tuple(self._points_at(rows[s]) for s in idx),
                               world_from_sensor=self.world_from_sensor[list(idx)].copy(),
                               boxes=self.boxes(end), ignore_points=movers(end),
                               earlier_boxes=tuple(self.boxes(s) for s in earlier),

@@ -130,7 +130,7 @@ def _batch(data: TrainingSet, grid, config: TrainConfig, step: int) -> Batch:
         # The crop's circumscribed disc, taken back through M^-1 into the unaugmented frame.
         c = similarity(-theta, 1.0 / scale)[:3, :3] @ centre
         raw = cache.sample(end, data.T, disc=(float(c[0]), float(c[1]), reach / scale),
-                           label_sweeps=config.loss_sweeps)
+                           label_sweeps=data.label_sweeps)
         samples.append(augment_sequence(raw, theta, scale))
     return make_batch(samples, crop, dynamic_threshold_mps=config.dynamic_threshold_mps)
 
