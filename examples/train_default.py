@@ -46,6 +46,8 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "default", help="run folder")
     parser.add_argument("--checkpoint-every", type=int, default=250)
+    parser.add_argument("--keep-checkpoints", type=int, default=3,
+                        help="how many of the newest checkpoints to keep (pick among them on validation)")
     parser.add_argument("--no-install", action="store_true",
                         help="do not copy the final model into workbench/weights/")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
@@ -62,6 +64,7 @@ def main() -> None:
     lr_step = args.lr_step or max(1, round(args.steps * 70_000 / 400_000))
     config = TrainConfig(steps=args.steps, lr=args.lr, lr_step_steps=lr_step, device=args.device,
                          checkpoint_every_steps=args.checkpoint_every,
+                         keep_checkpoints=args.keep_checkpoints,
                          loss_sweeps=args.loss_sweeps)
     # The simulator writes KITTI-like reflectance in [0, 1], hence intensity_scale 1.
     model_config = None if args.init else ModelConfig(intensity_scale=1.0)

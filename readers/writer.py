@@ -60,6 +60,7 @@ class atomic_path:
 
     def __init__(self, final: str | os.PathLike, *, overwrite: bool = False, protect=()) -> None:
         self.final = Path(final)
+        self.overwrite = overwrite
         for p in protect:
             if Path(p).exists() and self.final.exists() and os.path.samefile(p, self.final):
                 raise OutputExistsError(f"refusing to write over the input {self.final}")
@@ -91,12 +92,37 @@ class atomic_path:
             try:
                 with open(self.tmp, "rb+") as f:
                     os.fsync(f.fileno())  # ENOSPC may only show here (delayed allocation)
-                os.replace(self.tmp, self.final)
+                self._publish()
                 return
+            except FileExistsError:
+                self.tmp.unlink(missing_ok=True)
+                raise OutputExistsError(
+                    f"{self.final} was created by someone else while this output was being "
+                    "written; it was left alone and this output discarded (pass --force to "
+                    "replace it)") from None
             except OSError as e:
                 self.tmp.unlink(missing_ok=True)
                 raise write_error(self.final, e) from e
         self.tmp.unlink(missing_ok=True)
+
+    def _publish(self) -> None:
+        """Rename the temp file onto `final`. Without `overwrite` the "does not exist" check of
+        `__init__` may be stale by now (another process writing the same output), so the file
+        is hard-linked into place, which fails when `final` exists, instead of renamed over it;
+        where the filesystem has no hard links the check is repeated just before the rename."""
+        if self.overwrite:
+            os.replace(self.tmp, self.final)
+            return
+        try:
+            os.link(self.tmp, self.final)
+        except FileExistsError:
+            raise
+        except OSError:  # no hard links here (some network / FUSE filesystems)
+            if self.final.exists():
+                raise FileExistsError(self.final) from None
+            os.replace(self.tmp, self.final)
+            return
+        self.tmp.unlink()
 
 
 def write_error(final: Path, e: OSError) -> OutputWriteError:
