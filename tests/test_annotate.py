@@ -526,6 +526,35 @@ def test_write_error_in_the_writer_thread_surfaces_and_leaves_no_file(tmp_path, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "tiny.safetensors"]
 
 
+def test_rrd_lost_after_the_log_is_written_keeps_the_log_and_says_so(tmp_path):
+    """The .rrd's folder disappears mid-run (a real removal, not a mock): the recording cannot
+    be published, the error names it and says the annotated log is complete, and that log is."""
+    import shutil
+
+    from workbench.errors import OutputWriteError
+
+    src = _drive_log(tmp_path / "in.mcap", n_sweeps=5)
+    weights = _checkpoint(tmp_path)
+    rrd_dir = tmp_path / "recordings"
+    rrd_dir.mkdir()
+    out = tmp_path / "in.motion.mcap"
+
+    def remove_folder(sweep, frame):
+        if frame.index == 1:
+            shutil.rmtree(rrd_dir)
+
+    with pytest.raises(OutputWriteError, match=r"out\.rrd.*written in full and kept"):
+        annotate_log(src, out, weights=weights, rrd_path=rrd_dir / "out.rrd",
+                     on_frame=remove_folder)
+    assert not rrd_dir.exists()
+    assert _records(out, drop_motion=True) == _records(src)
+    with open(out, "rb") as f:  # the motion channels of every sweep are there
+        motion = Counter(c.topic for _, c, _ in make_reader(f).iter_messages(topics=list(MOTION)))
+    assert motion == {t: 5 for t in MOTION}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "in.motion.mcap",
+                                                          "tiny.safetensors"]
+
+
 def test_not_mcap_is_refused_by_the_library(tmp_path):
     """annotate_log on a non-MCAP file raises NotMcapError before loading any model."""
     junk = tmp_path / "junk.mcap"

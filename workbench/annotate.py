@@ -35,7 +35,7 @@ from workbench import __version__
 from workbench._annotate_pass import AfterModel, Copier, annotate_records
 from workbench._placement import ThreadPlacement
 from workbench._write_behind import WriteBehind
-from workbench.errors import ConfigError, OutputExistsError
+from workbench.errors import ConfigError, OutputExistsError, OutputWriteError
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
@@ -255,7 +255,7 @@ def annotate_log(
         ok = True
     finally:
         if recorder is not None:
-            recorder.__exit__(None if ok else RuntimeError, None, None)
+            _close_recorder(recorder, ok, output_path)
     summary.tracks = len(after.track_ids)
     sk = log.skipped
     summary.skipped = {k: v for k, v in (("missing_pose", sk.missing_pose), ("empty", sk.empty),
@@ -266,6 +266,19 @@ def annotate_log(
     summary.rrd = str(rrd_path) if rrd_path is not None else None
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _close_recorder(recorder, ok: bool, output_path: Path) -> None:
+    """Finish (or, after a failure, drop) the `.rrd`. When only the `.rrd` fails, the annotated
+    log is already complete and stays: the error says so, so nobody re-runs a night's work for
+    a lost recording (`workbench view` can render one from the `.mcap`)."""
+    try:
+        recorder.__exit__(None if ok else RuntimeError, None, None)
+    except OutputWriteError as e:
+        if not ok:
+            raise
+        raise OutputWriteError(f"{e}; the annotated log {output_path} was written in full and "
+                               "kept") from e
 
 
 class _TorchThreads:
