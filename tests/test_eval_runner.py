@@ -216,6 +216,46 @@ def test_cli_eval_writes_the_report(tmp_path):
     assert "| tiny |" in md and "| zero |" in md and "| oracle |" in md
 
 
+def test_cli_eval_preset_benchmark_simulates_held_out_logs_and_reuses_them(tmp_path):
+    """`workbench eval --preset benchmark` end to end on a small config: one 0.3 s benchmark log
+    is simulated into OUT/logs and scored; a second run reuses it (same bytes, same table)."""
+    from typer.testing import CliRunner
+
+    from tests.model_helpers import small_model
+    from workbench.cli import app
+    from workbench.model import save_checkpoint
+
+    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", small_model())
+    out = tmp_path / "out"
+    args = ["eval", "--preset", "benchmark", "--sim-logs", "1", "--sim-duration", "0.3",
+            "--weights", f"tiny={ckpt}", "--baselines", "zero,oracle", "--out", str(out),
+            "--quiet", "--no-plots"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    logs = sorted((out / "logs").iterdir())
+    assert [p.name for p in logs] == ["benchmark-000-0.3s.mcap"]
+    data = json.loads((out / "results.json").read_text())
+    assert [Path(x["path"]).name for x in data["logs"]] == ["benchmark-000-0.3s.mcap"]
+    assert data["logs"][0]["scored"] == 2  # 3 sweeps, the first one warm-up
+    first = (out / "results.md").read_text()
+    stamp = logs[0].stat().st_mtime_ns
+    r = CliRunner().invoke(app, args + ["--force"])
+    assert r.exit_code == 0, r.output
+    assert logs[0].stat().st_mtime_ns == stamp  # reused, not simulated again
+    strip = lambda md: [line.rsplit("|", 2)[0] for line in md.splitlines()]  # ms/sweep varies
+    assert strip((out / "results.md").read_text()) == strip(first)
+
+
+def test_cli_eval_refuses_a_preset_that_is_not_held_out(tmp_path):
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    r = CliRunner().invoke(app, ["eval", "--preset", "train", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "takes 'benchmark'" in r.output
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.skipif(not AV2_LOG.is_dir(), reason=f"Argoverse 2 sample absent ({AV2_LOG})")
 def test_oracle_beats_zero_motion_on_the_argoverse2_pair(tmp_path):
     """On real ground truth (the imported AV2 pair) the oracle's EPE-dynamic is below zero motion's."""

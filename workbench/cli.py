@@ -229,8 +229,13 @@ def eval_cmd(
     logs: Optional[list[Path]] = typer.Argument(None, help="MCAP logs with ground truth "
                                                 "(/gt/points or /gt/boxes)."),
     out: Path = typer.Option(..., "-o", "--out", help="Folder for results.md, results.json and plots."),
-    simulate_benchmark: int = typer.Option(0, "--simulate-benchmark", help="Also simulate N logs of "
-                                           "the benchmark preset (seeds 0..N-1) into OUT/logs."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="benchmark: also evaluate on "
+                                         "the simulator's held-out benchmark preset (--sim-logs "
+                                         "logs, seeds 0..N-1, simulated into OUT/logs once and "
+                                         "reused)."),
+    sim_logs: int = typer.Option(3, "--sim-logs", min=1, help="Logs of --preset benchmark."),
+    simulate_benchmark: int = typer.Option(0, "--simulate-benchmark", hidden=True,
+                                           help="Old spelling of --preset benchmark --sim-logs N."),
     sim_duration: Optional[float] = typer.Option(None, "--sim-duration",
                                                  help="Seconds per simulated log (preset: 20)."),
     weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet checkpoint; repeat "
@@ -265,10 +270,15 @@ def eval_cmd(
                         max_sweeps=max_sweeps, untwist=untwist, lidar_topic=lidar_topic)
     chosen = [b.strip() for b in baselines.split(",") if b.strip()]
     logs = list(logs or [])
+    if preset is not None and preset != "benchmark":
+        _fail(ValueError(f"--preset {preset!r}: eval takes 'benchmark', the held-out evaluation "
+                         "preset; simulate other logs with `workbench simulate` and pass them as LOGS"))
     if simulate_benchmark:
-        logs += simulate(out / "logs", simulate_benchmark, duration_s=sim_duration)
+        preset, sim_logs = "benchmark", simulate_benchmark
+    if preset == "benchmark":
+        logs += simulate(out / "logs", sim_logs, duration_s=sim_duration)
     if not logs:
-        _fail(ValueError("give LOGS or --simulate-benchmark N"))
+        _fail(ValueError("give LOGS or --preset benchmark"))
     def progress(log: str, sweeps: int) -> None:
         if not quiet and sweeps % 10 == 0:
             typer.echo(f"{Path(log).name}: {sweeps} sweeps", err=True)
