@@ -53,6 +53,9 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
     parser.add_argument("--loss-sweeps", type=int, default=1,
                         help="the loss covers the last K sweeps of each 5-sweep sequence")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--stretch-prob", type=float, default=0.0,
+                        help="long-vehicle augmentation: chance per moving labelled vehicle")
     parser.add_argument("--init", type=Path, default=None,
                         help="start a new run from this checkpoint (fine-tuning)")
     args = parser.parse_args()
@@ -65,7 +68,8 @@ def main() -> None:
     config = TrainConfig(steps=args.steps, lr=args.lr, lr_step_steps=lr_step, device=args.device,
                          checkpoint_every_steps=args.checkpoint_every,
                          keep_checkpoints=args.keep_checkpoints,
-                         loss_sweeps=args.loss_sweeps)
+                         loss_sweeps=args.loss_sweeps, stretch_prob=args.stretch_prob,
+                         num_threads=args.threads)
     # The simulator writes KITTI-like reflectance in [0, 1], hence intensity_scale 1.
     model_config = None if args.init else ModelConfig(intensity_scale=1.0)
     result = train(config, logs, args.run, model_config=model_config, resume=True,

@@ -176,6 +176,9 @@ def train_cmd(
              "(1: the last only; sweeps - 1: every sweep with a history). Recurrent variants."),
     init: Optional[Path] = typer.Option(
         None, "--init", help="Start a new run from this checkpoint (fine-tuning); its config wins."),
+    stretch_prob: float = typer.Option(
+        0.0, "--stretch-prob", help="Chance that each moving labelled vehicle of a sequence is "
+                                    "made truck- or bus-sized (long-vehicle augmentation; 0: off)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -189,6 +192,7 @@ def train_cmd(
         label_source=parse_enum(LabelSource, label_source, "label source"),
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
+        stretch_prob=stretch_prob,
     )
     if init is not None:
         model_config = None  # the checkpoint's

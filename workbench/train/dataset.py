@@ -279,6 +279,10 @@ class LogCache:
                           yaw=bx["box_yaw"][a:b], velocity=bx["box_velocity"][a:b],
                           yaw_rate=bx["box_yaw_rate"][a:b])
 
+    def box_ids(self, s: int) -> np.ndarray:
+        """(K,) track ids of `boxes(s)`, row for row."""
+        return self._boxes["box_id"][self._box_off[s]:self._box_off[s + 1]]
+
     def sample(self, end: int, T: int, disc: tuple[float, float, float] | None = None,
                label_sweeps: int = 1) -> SequenceSample:
         """The T sweeps ending at `end`, with the boxes and mover flags of the last

@@ -27,6 +27,7 @@ from workbench.labels import DYNAMIC_THRESHOLD_MPS
 from workbench.train.augment import (augment_boxes, augment_sequence, random_augmentation,
                                      similarity)
 from workbench.train.batch import Batch, choose_crop, make_batch
+from workbench.train.stretch import StretchConfig, stretch_vehicles
 from workbench.train.dataset import CacheSpec, LabelSource, LogCache, TrainingSet, cache_log
 from workbench.train.state import (latest_state, load_optimizer_state, prune_checkpoints,
                                    save_train_state)
@@ -47,6 +48,8 @@ class TrainConfig:
     `num_sweeps - 1`: every sweep with a history), each step against its own sweep's labels, so
     that the model also learns what it must say after 2, 3, ... sweeps (a log's start, and the
     Argoverse 2 pair). Only for recurrent variants when above 1.
+    `stretch_prob`: the chance that each moving labelled vehicle of a sequence is made truck- or
+    bus-sized (`workbench.train.stretch`; 0 = off, the paper has no such augmentation).
     """
 
     steps: int = 400_000
@@ -76,6 +79,7 @@ class TrainConfig:
     cache_dir: str | None = None
     num_threads: int = 0  # 0 = torch's default
     loss_sweeps: int = 1
+    stretch_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
@@ -91,6 +95,7 @@ class TrainConfig:
         if not 1 <= self.loss_sweeps <= self.num_sweeps:
             raise ConfigError(f"loss_sweeps must be in [1, num_sweeps={self.num_sweeps}], got "
                               f"{self.loss_sweeps}")
+        StretchConfig(prob=self.stretch_prob)  # validates it
         if not isinstance(self.label_source, LabelSource):
             raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
 
@@ -131,6 +136,11 @@ def _batch(data: TrainingSet, grid, config: TrainConfig, step: int) -> Batch:
         c = similarity(-theta, 1.0 / scale)[:3, :3] @ centre
         raw = cache.sample(end, data.T, disc=(float(c[0]), float(c[1]), reach / scale),
                            label_sweeps=data.label_sweeps)
+        if config.stretch_prob > 0:
+            idx = range(end - data.T + 1, end + 1)
+            raw = stretch_vehicles(raw, [cache.boxes(s) for s in idx],
+                                   [cache.box_ids(s) for s in idx], rng,
+                                   StretchConfig(prob=config.stretch_prob))
         samples.append(augment_sequence(raw, theta, scale))
     return make_batch(samples, crop, dynamic_threshold_mps=config.dynamic_threshold_mps)
 
