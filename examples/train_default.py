@@ -56,6 +56,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--stretch-prob", type=float, default=0.0,
                         help="long-vehicle augmentation: chance per moving labelled vehicle")
+    parser.add_argument("--background-velocity-weight", type=float, default=0.0,
+                        help="weight of a velocity loss towards 0 on static-world cells (0: off)")
     parser.add_argument("--init", type=Path, default=None,
                         help="start a new run from this checkpoint (fine-tuning)")
     args = parser.parse_args()
@@ -69,7 +71,8 @@ def main() -> None:
                          checkpoint_every_steps=args.checkpoint_every,
                          keep_checkpoints=args.keep_checkpoints,
                          loss_sweeps=args.loss_sweeps, stretch_prob=args.stretch_prob,
-                         num_threads=args.threads)
+                         num_threads=args.threads,
+                         background_velocity_weight=args.background_velocity_weight)
     # The simulator writes KITTI-like reflectance in [0, 1], hence intensity_scale 1.
     model_config = None if args.init else ModelConfig(intensity_scale=1.0)
     result = train(config, logs, args.run, model_config=model_config, resume=True,

@@ -103,6 +103,21 @@ def test_ignore_points_outside_label_boxes() -> None:
     assert lab.known[20, 20] and not lab.ignore[20, 20]
 
 
+def test_background_is_the_occupied_static_world() -> None:
+    """Background cells: occupied, outside every label box, not ignored (the point of an
+    unlabelled mover is neither background nor known; the box's point is known)."""
+    boxes = _boxes([[0.0, 0.0, 0.0]], [[1.0, 1.0, 1.0]], [0.0], [[2.0, 0.0]])
+    pts = np.array([[0.05, 0.05, 0.0], [2.05, 2.05, 0.0], [-3.0, -3.0, 0.0], [-3.1, 1.5, 0.0]],
+                   np.float32)
+    lab = rasterize_labels(GRID, boxes, pts, ignore_points=np.array([False, True, False, False]))
+    expected = np.zeros(GRID.shape, bool)
+    expected[5, 5] = expected[27, 4] = True  # (-3, -3) and (-3.1, 1.5): rows are y, columns x
+    np.testing.assert_array_equal(lab.background, expected)
+    assert lab.known[20, 20] and lab.ignore[30, 30]
+    batch = Labels.stack([lab, lab])
+    assert tuple(batch.background.shape) == (2, 40, 40) and batch.background.sum() == 4
+
+
 def test_boxes_outside_the_grid_are_skipped() -> None:
     """A box entirely outside the grid lights nothing; one straddling the edge is clipped."""
     boxes = _boxes([[10.0, 0.0, 0.0], [4.0, 0.0, 0.0]], [[2, 2, 1], [1.2, 1.2, 1.0]], [0, 0],

@@ -93,3 +93,32 @@ def test_shape_mismatch_is_a_clear_error() -> None:
     lab.velocity = torch.zeros(1, 2, 1, 3)
     with pytest.raises(ValueError, match=r"\(1, 2, 1, 3\)"):
         amdnet_loss(out, lab)
+
+
+def _with_background(background):
+    out, lab = _case(pred_v=[[0.5, 0.0], [3.0, 0.0], [0.2, -0.1]], seg_logit=[0.0, 0.0, 0.0],
+                     label_v=[[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]], known=[True, False, False],
+                     dynamic=[0.0, 0.0, 0.0], ignore=[False, False, False])
+    lab.background = None if background is None else torch.tensor(background).reshape(1, 1, -1)
+    return out, lab
+
+
+def test_background_velocity_term_pulls_the_static_world_to_zero() -> None:
+    """With background_weight w, L_vel gains w x the mean SmoothL1 of the background cells'
+    predicted velocity; w = 0 is the paper's loss whatever the labels hold."""
+    out, lab = _with_background([False, True, True])
+    paper = amdnet_loss(out, lab).vel.item()
+    assert paper == pytest.approx(0.5 * 0.5 ** 2)  # the one known cell
+    bg = ((3.0 - 0.5) + (0.5 * 0.2 ** 2 + 0.5 * 0.1 ** 2)) / 2
+    parts = amdnet_loss(out, lab, background_weight=2.0)
+    assert parts.vel.item() == pytest.approx(paper + 2.0 * bg)
+    assert parts.total.item() == pytest.approx(parts.vel.item() + 5.0 * parts.seg.item())
+    parts.total.backward()
+    assert out.velocity.grad[0, 0, 0, 1].item() == pytest.approx(2.0 / 2)  # d/dv of w * |v| / 2
+
+
+def test_background_weight_without_background_labels_is_an_error() -> None:
+    out, lab = _with_background(None)
+    assert amdnet_loss(out, lab).vel.item() == pytest.approx(0.125)
+    with pytest.raises(ValueError, match="background"):
+        amdnet_loss(out, lab, background_weight=1.0)

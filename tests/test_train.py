@@ -329,12 +329,14 @@ def test_cli_train_fine_tunes_with_a_loss_on_several_sweeps(tiny_log, tmp_path) 
     ckpt = tmp_path / "base" / "final.safetensors"
     tuned = CliRunner().invoke(app, args[:-2] + ["--out", str(tmp_path / "tuned"), "--init",
                                                  str(ckpt), "--loss-sweeps", "2",
-                                                 "--stretch-prob", "0.5"])
+                                                 "--stretch-prob", "0.5",
+                                                 "--background-velocity-weight", "0.5"])
     assert tuned.exit_code == 0, tuned.output
     model, meta = load_checkpoint(tmp_path / "tuned" / "final.safetensors")
     assert model.config.intensity_scale == 255 and meta["init_weights"] == ckpt.name
     assert json.loads(meta["train_config"])["loss_sweeps"] == 2
     assert json.loads(meta["train_config"])["stretch_prob"] == 0.5
+    assert json.loads(meta["train_config"])["background_velocity_weight"] == 0.5
     clash = CliRunner().invoke(app, args + ["--out", str(tmp_path / "x"), "--init", str(ckpt)])
     assert clash.exit_code == 2 and "--intensity-scale" in clash.output
 

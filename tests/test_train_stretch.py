@@ -166,6 +166,8 @@ def test_training_with_stretched_vehicles_runs_and_labels_the_larger_boxes(tmp_p
     assert r.steps == 2 and np.isfinite(r.last_loss)
     with pytest.raises(ConfigError):
         TrainConfig(stretch_prob=-0.1)
+    with pytest.raises(ConfigError):
+        TrainConfig(background_velocity_weight=-1.0)
 
     data = TrainingSet([LogCache(cache_log(log, tmp_path / "c", CacheSpec(max_radius_m=30.0)))], 5)
     grid = _tiny_model().grid

@@ -179,6 +179,10 @@ def train_cmd(
     stretch_prob: float = typer.Option(
         0.0, "--stretch-prob", help="Chance that each moving labelled vehicle of a sequence is "
                                     "made truck- or bus-sized (long-vehicle augmentation; 0: off)."),
+    background_velocity_weight: float = typer.Option(
+        0.0, "--background-velocity-weight",
+        help="Weight of a velocity loss towards 0 on the static world's cells (0: the paper's "
+             "loss, velocity only inside label boxes)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -192,7 +196,7 @@ def train_cmd(
         label_source=parse_enum(LabelSource, label_source, "label source"),
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
-        stretch_prob=stretch_prob,
+        stretch_prob=stretch_prob, background_velocity_weight=background_velocity_weight,
     )
     if init is not None:
         model_config = None  # the checkpoint's

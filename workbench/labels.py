@@ -82,21 +82,33 @@ class Labels:
 
     velocity (2, H, W) float32 m/s (vx, vy), zero where unknown; known (H, W) bool: inside a
     label box and occupied; dynamic (H, W) float32 0/1; ignore (H, W) bool: excluded from both
-    losses. Fields may be numpy arrays or (after `stack`) torch tensors with a leading batch axis.
+    losses; background (H, W) bool or None: occupied, outside every label box and not ignored,
+    i.e. the static world, whose velocity over the ground is 0 (used by the loss only when asked:
+    `amdnet_loss(..., background_weight=)`). Fields may be numpy arrays or (after `stack`) torch
+    tensors with a leading batch axis.
     """
 
     velocity: np.ndarray | torch.Tensor
     known: np.ndarray | torch.Tensor
     dynamic: np.ndarray | torch.Tensor
     ignore: np.ndarray | torch.Tensor
+    background: np.ndarray | torch.Tensor | None = None
 
     @staticmethod
     def stack(labels: list["Labels"], device: torch.device | str = "cpu") -> "Labels":
-        """A batch: velocity (B, 2, H, W), known/dynamic/ignore (B, H, W) torch tensors."""
+        """A batch: velocity (B, 2, H, W), known/dynamic/ignore/background (B, H, W) torch
+        tensors (background None unless every item has it)."""
         def cat(name: str) -> torch.Tensor:
             return torch.from_numpy(np.stack([getattr(lab, name) for lab in labels])).to(device)
 
-        return Labels(cat("velocity"), cat("known"), cat("dynamic"), cat("ignore"))
+        has_bg = all(lab.background is not None for lab in labels)
+        return Labels(cat("velocity"), cat("known"), cat("dynamic"), cat("ignore"),
+                      cat("background") if has_bg else None)
+
+    def to(self, device: torch.device | str) -> "Labels":
+        """The same (stacked) labels on `device`."""
+        return Labels(*(None if x is None else x.to(device) for x in
+                        (self.velocity, self.known, self.dynamic, self.ignore, self.background)))
 
 
 def occupied_cells(grid: GridConfig, xyz: np.ndarray) -> np.ndarray:
@@ -162,7 +174,8 @@ def rasterize_labels(
         velocity[1, rows, cols] = np.where(inside, vy, velocity[1, rows, cols])
         inside_any[rows, cols] |= inside
 
-    known = inside_any & occupied_cells(grid, xyz)
+    occupied = occupied_cells(grid, xyz)
+    known = inside_any & occupied
     velocity *= known
     speed = np.hypot(velocity[0], velocity[1])
     dynamic = (known & (speed > dynamic_threshold_mps)).astype(np.float32)
@@ -170,4 +183,6 @@ def rasterize_labels(
         ignore = occupied_cells(grid, xyz[ignore_points]) & ~inside_any
     else:
         ignore = np.zeros((H, W), dtype=bool)
-    return Labels(velocity=velocity, known=known, dynamic=dynamic, ignore=ignore)
+    background = occupied & ~inside_any & ~ignore
+    return Labels(velocity=velocity, known=known, dynamic=dynamic, ignore=ignore,
+                  background=background)

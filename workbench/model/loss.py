@@ -8,6 +8,14 @@
   (`pos_weight = beta`), which is stable for large |logit|.
 The loss uses the raw velocity head output (not masked by the segmentation), so a dynamic cell
 that the segmentation misses still teaches the velocity branch.
+
+Ours, off by default (`background_weight` 0 is the paper's loss): `background_weight * L_bg`
+added to `L_vel`, with `L_bg` the same SmoothL1 against velocity 0, averaged over the background
+cells (occupied, outside every label box, not ignored: the static world). The paper's `L_vel`
+leaves the velocity head free outside label boxes, so where the segmentation wrongly says
+"dynamic" (parked cars, walls) the masked output carries whatever speed the head makes up there,
+and such points rank among the movers. Averaged on its own, the background term does not drown
+the few box cells.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ class LossTargets(Protocol):
     known: torch.Tensor
     dynamic: torch.Tensor
     ignore: torch.Tensor
+    background: torch.Tensor | None  # (B, H, W) bool, for background_weight > 0
 
 
 class _Predictions(Protocol):
@@ -42,8 +51,9 @@ class LossParts(NamedTuple):
 
 
 def amdnet_loss(output: _Predictions, labels: LossTargets, *, alpha: float = 5.0,
-                beta: float = 100.0) -> LossParts:
-    """Scalar loss parts of a batch; `output` is an `AMDNetOutput` (velocity, seg_logit)."""
+                beta: float = 100.0, background_weight: float = 0.0) -> LossParts:
+    """Scalar loss parts of a batch; `output` is an `AMDNetOutput` (velocity, seg_logit).
+    `vel` includes the background term when `background_weight` > 0."""
     B, _, H, W = output.velocity.shape
     if output.seg_logit.shape != (B, 1, H, W) or labels.velocity.shape != (B, 2, H, W):
         raise ValueError(f"loss expects velocity (B, 2, H, W), seg_logit (B, 1, H, W) and labels "
@@ -56,6 +66,15 @@ def amdnet_loss(output: _Predictions, labels: LossTargets, *, alpha: float = 5.0
                                 reduction="none").sum(dim=1)  # (B, H, W)
     # Masked sum / clamped count: 0 (not NaN) without known cells, and gradients stay finite.
     vel = (per_cell * known).sum() / n_known.clamp(min=1)
+    if background_weight > 0:
+        bg = getattr(labels, "background", None)
+        if bg is None:
+            raise ValueError("background_weight > 0 needs labels with background cells")
+        bg = bg.bool()
+        # Against 0: SmoothL1 of the prediction itself.
+        per_bg = F.smooth_l1_loss(output.velocity, torch.zeros_like(output.velocity),
+                                  reduction="none").sum(dim=1)
+        vel = vel + background_weight * (per_bg * bg).sum() / bg.sum().clamp(min=1)
 
     logit = output.seg_logit[:, 0]  # (B, H, W)
     target = labels.dynamic.to(logit.dtype)

@@ -38,14 +38,12 @@ class Batch:
     label_sweeps: int = 1
 
     def to(self, device: torch.device | str) -> "Batch":
-        lab = self.labels
         return Batch(
             points=[p.to(device) for p in self.points],
             batch_index=[b.to(device) for b in self.batch_index],
             world_from_sensor=self.world_from_sensor.to(device),
             grid=self.grid,
-            labels=Labels(lab.velocity.to(device), lab.known.to(device), lab.dynamic.to(device),
-                          lab.ignore.to(device)),
+            labels=self.labels.to(device),
             label_sweeps=self.label_sweeps,
         )
 

@@ -50,6 +50,8 @@ class TrainConfig:
     Argoverse 2 pair). Only for recurrent variants when above 1.
     `stretch_prob`: the chance that each moving labelled vehicle of a sequence is made truck- or
     bus-sized (`workbench.train.stretch`; 0 = off, the paper has no such augmentation).
+    `background_velocity_weight`: weight of a velocity loss towards 0 on the static world's cells
+    (`workbench.model.loss`; 0 = off, the paper's loss).
     """
 
     steps: int = 400_000
@@ -80,6 +82,7 @@ class TrainConfig:
     num_threads: int = 0  # 0 = torch's default
     loss_sweeps: int = 1
     stretch_prob: float = 0.0
+    background_velocity_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
@@ -96,6 +99,9 @@ class TrainConfig:
             raise ConfigError(f"loss_sweeps must be in [1, num_sweeps={self.num_sweeps}], got "
                               f"{self.loss_sweeps}")
         StretchConfig(prob=self.stretch_prob)  # validates it
+        if not self.background_velocity_weight >= 0:
+            raise ConfigError(f"background_velocity_weight must be >= 0, got "
+                              f"{self.background_velocity_weight}")
         if not isinstance(self.label_source, LabelSource):
             raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
 
@@ -263,7 +269,8 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
             torch.manual_seed(config.seed * 1_000_003 + step)
             batch = _batch(data, model_config.grid, config, step).to(device)
             out = _forward(model, batch)
-            parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta)
+            parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta,
+                                background_weight=config.background_velocity_weight)
             optimizer.zero_grad(set_to_none=True)
             parts.total.backward()
             if config.grad_clip_norm > 0:
