@@ -71,10 +71,8 @@ def amdnet_loss(output: _Predictions, labels: LossTargets, *, alpha: float = 5.0
         if bg is None:
             raise ValueError("background_weight > 0 needs labels with background cells")
         bg = bg.bool()
-        # Against 0: SmoothL1 of the prediction itself.
-        per_bg = F.smooth_l1_loss(output.velocity, torch.zeros_like(output.velocity),
-                                  reduction="none").sum(dim=1)
-        vel = vel + background_weight * (per_bg * bg).sum() / bg.sum().clamp(min=1)
+        # Labels are 0 outside known cells, so per_cell there is already SmoothL1 against 0.
+        vel = vel + background_weight * (per_cell * bg).sum() / bg.sum().clamp(min=1)
 
     logit = output.seg_logit[:, 0]  # (B, H, W)
     target = labels.dynamic.to(logit.dtype)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from readers.transforms import from_xyz_yaw, invert, transform_points
 from workbench.errors import ConfigError
 from workbench.labels import LabelBoxes
 from workbench.train.augment import SequenceSample
@@ -102,7 +103,8 @@ def stretch_vehicles(sample: SequenceSample, boxes: list[LabelBoxes], ids: list[
                 continue
             own, inside_new, moved = _extend(p, b.center[j], b.size[j], b.yaw[j], gaps, config)
             keep_mask &= ~(inside_new & ~own)  # others' points inside the new body
-            p = p.copy()
+            if not extra:
+                p = p.copy()  # once a sweep; the sample's own arrays stay as they are
             p[own] = moved[:int(own.sum())]
             extra.append(moved[int(own.sum()):])
             size[j] = b.size[j] + gaps
@@ -124,9 +126,8 @@ def _extend(p: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float, gap
     """(rows of the object's own points, rows inside the extended box above the road, the own
     points moved followed by the new ones) for one box of one sweep; the new rows copy the
     feature columns of the points they repeat."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = p[:, :3].astype(np.float64) - center
-    local = np.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c, d[:, 2]], axis=1)
+    sensor_from_box = from_xyz_yaw(*center, yaw)
+    local = transform_points(invert(sensor_from_box), p[:, :3].astype(np.float64))
     half = size / 2
     above_road = local[:, 2] > -half[2] + config.ground_m
     margin = np.array([0.2, 0.2, 0.2])
@@ -144,11 +145,7 @@ def _extend(p: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float, gap
     for axis, centred in ((0, True), (1, True), (2, False)):
         obj, feats = _split_fill(obj, feats, axis, gaps[axis], config.slice_m, centred)
     # The moved own points first (their rows stay), then the copies.
-    world = np.empty((len(obj), 3))
-    world[:, 0] = obj[:, 0] * c - obj[:, 1] * s + center[0]
-    world[:, 1] = obj[:, 0] * s + obj[:, 1] * c + center[1]
-    world[:, 2] = obj[:, 2] + center[2]
-    moved = np.concatenate([world.astype(p.dtype), feats], axis=1)
+    moved = np.concatenate([transform_points(sensor_from_box, obj).astype(p.dtype), feats], axis=1)
     return own, inside_new, moved
 
 
