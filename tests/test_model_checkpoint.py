@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -90,3 +92,79 @@ def test_reserved_metadata_keys_are_refused(tmp_path):
     """User metadata cannot overwrite the stored config."""
     with pytest.raises(Exception, match="reserved"):
         save_checkpoint(tmp_path / "m.safetensors", small_model(), metadata={"model_config": "{}"})
+
+
+def test_average_is_the_mean_of_the_weights(tmp_path):
+    """Float tensors (BN statistics included) are the element-wise mean; integer counters come
+    from the last checkpoint; the sources are recorded in the metadata."""
+    from workbench.model import average_checkpoints
+
+    models = [small_model(seed=s) for s in (0, 1, 2)]
+    for i, m in enumerate(models):
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
+                mod.num_batches_tracked.fill_(10 * (i + 1))
+    paths = [save_checkpoint(tmp_path / f"step_{i}.safetensors", m, metadata={"step": str(100 * i)})
+             for i, m in enumerate(models)]
+    out = average_checkpoints(paths, tmp_path / "avg.safetensors")
+    avg, meta = load_checkpoint(out)
+    states = [m.state_dict() for m in models]
+    checked = 0
+    for k, v in avg.state_dict().items():
+        if v.is_floating_point():
+            expected = sum(s[k].double() for s in states) / 3
+            torch.testing.assert_close(v, expected.float(), rtol=0, atol=1e-6)
+            assert not torch.equal(v, states[0][k]) or torch.equal(states[0][k], states[1][k])
+            checked += 1
+        else:
+            assert torch.equal(v, states[2][k]) and int(v.max()) in (0, 30), k
+    assert checked > 10 and any("running_var" in k for k in avg.state_dict())
+    sources = json.loads(meta["averaged_from"])
+    assert [s["file"] for s in sources] == [p.name for p in paths]
+    assert [s["step"] for s in sources] == ["0", "100", "200"] and meta["step"] == "200"
+
+
+def test_average_refuses_what_cannot_be_averaged(tmp_path):
+    """Different networks, one checkpoint, the same file twice, an existing or input output."""
+    from workbench.errors import ConfigError, OutputExistsError
+    from workbench.model import average_checkpoints
+
+    a = save_checkpoint(tmp_path / "a.safetensors", small_model(seed=0))
+    b = save_checkpoint(tmp_path / "b.safetensors", small_model(seed=1))
+    wide = save_checkpoint(tmp_path / "wide.safetensors", small_model(head_channels=16))
+    with pytest.raises(CheckpointError, match="another network"):
+        average_checkpoints([a, wide], tmp_path / "x.safetensors")
+    with pytest.raises(ConfigError, match="at least two"):
+        average_checkpoints([a], tmp_path / "x.safetensors")
+    with pytest.raises(ConfigError, match="named twice"):
+        average_checkpoints([a, tmp_path / "." / "a.safetensors"], tmp_path / "x.safetensors")
+    with pytest.raises(ConfigError, match="one of the inputs"):
+        average_checkpoints([a, b], b, overwrite=True)
+    (tmp_path / "exists.safetensors").write_bytes(b"keep me")
+    with pytest.raises(OutputExistsError):
+        average_checkpoints([a, b], tmp_path / "exists.safetensors")
+    assert (tmp_path / "exists.safetensors").read_bytes() == b"keep me"
+    average_checkpoints([a, b], tmp_path / "exists.safetensors", overwrite=True)
+    load_checkpoint(tmp_path / "exists.safetensors")
+
+
+def test_average_weights_command(tmp_path):
+    """`workbench average-weights A B -o OUT` writes a loadable average; a bad input exits 2
+    with the reason and no traceback."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    a = save_checkpoint(tmp_path / "a.safetensors", small_model(seed=0))
+    b = save_checkpoint(tmp_path / "b.safetensors", small_model(seed=1))
+    r = CliRunner().invoke(app, ["average-weights", str(a), str(b), "-o", str(tmp_path / "m.safetensors")])
+    assert r.exit_code == 0, r.output
+    assert "mean of 2 checkpoints" in r.output
+    load_checkpoint(tmp_path / "m.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a checkpoint")
+    r = subprocess.run([sys.executable, "-m", "workbench.cli", "average-weights", str(a),
+                        str(tmp_path / "junk.safetensors"), "-o", str(tmp_path / "n.safetensors")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "junk.safetensors" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "n.safetensors").exists()

@@ -211,6 +211,20 @@ def train_cmd(
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
 
 
+@app.command("average-weights")
+def average_weights_cmd(
+    checkpoints: list[Path] = typer.Argument(..., help="Two or more checkpoints of one network "
+                                                       "(for example a run's last few)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Output .safetensors."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+):
+    """Average the weights of several checkpoints of one run into one checkpoint."""
+    from workbench.model import average_checkpoints
+
+    path = average_checkpoints(checkpoints, out, overwrite=force)
+    typer.echo(f"wrote {path} (mean of {len(checkpoints)} checkpoints)")
+
+
 @app.command("simulate")
 def simulate_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),

@@ -5,6 +5,7 @@ Knows tensors and the grid (`workbench.grid`); nothing of MCAP, rerun or the CLI
 
 from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
 from workbench.model.checkpoint import (
+    average_checkpoints,
     checkpoint_sha256,
     default_weights_path,
     load_checkpoint,
@@ -26,6 +27,7 @@ __all__ = [
     "StepResult",
     "Variant",
     "Voxels",
+    "average_checkpoints",
     "checkpoint_sha256",
     "default_weights_path",
     "load_checkpoint",

@@ -10,7 +10,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from workbench.errors import CheckpointError, ConfigError
+from workbench.errors import CheckpointError, ConfigError, OutputExistsError
 from workbench.model.amdnet import AMDNet
 from workbench.model.config import ModelConfig
 
@@ -19,6 +19,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "load_extra_tensors",
+    "average_checkpoints",
     "checkpoint_sha256",
     "default_weights_path",
     "load_default_model",
@@ -118,6 +119,48 @@ def load_extra_tensors(path: str | Path, *, device: str | torch.device = "cpu") 
     _, tensors = _read(Path(path), str(device))
     n = len(_EXTRA_PREFIX)
     return {k[n:]: v for k, v in tensors.items() if k.startswith(_EXTRA_PREFIX)}
+
+
+def average_checkpoints(paths: list[str | Path], out: str | Path, *,
+                        overwrite: bool = False) -> Path:
+    """Write to `out` the mean of the weights of several checkpoints of one network.
+
+    Meant for checkpoints of one run a few hundred steps apart (weight averaging in the style of
+    stochastic weight averaging): the mean of neighbouring checkpoints scores like the best of
+    them on held-out logs, so a shipped file does not depend on which step happened to be lucky.
+    Float tensors (BatchNorm running statistics included) are averaged in float64; integer ones
+    (`num_batches_tracked`) come from the last checkpoint. All checkpoints must hold the same
+    model config. The metadata is the last checkpoint's, plus `averaged_from` (JSON: file names
+    and their `step` metadata). Extra tensors (optimiser moments) are not carried over.
+    """
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    if len(paths) < 2:
+        raise ConfigError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    if len({p.resolve() for p in paths}) != len(paths):
+        raise ConfigError("the same checkpoint is named twice: " + ", ".join(map(str, paths)))
+    if out.resolve() in {p.resolve() for p in paths}:
+        raise ConfigError(f"{out} is one of the inputs; write the average elsewhere")
+    if out.exists() and not overwrite:
+        raise OutputExistsError(f"{out} exists; pass overwrite=True (--force) to replace it")
+    model, meta = load_checkpoint(paths[0])
+    total = {k: v.double() if v.is_floating_point() else v.clone()
+             for k, v in model.state_dict().items()}
+    sources = [{"file": paths[0].name, "step": meta.get("step")}]
+    for p in paths[1:]:
+        other, meta = load_checkpoint(p)
+        if other.config != model.config:
+            raise CheckpointError(f"{p} holds another network than {paths[0]}: averaging needs one "
+                                  "model config")
+        for k, v in other.state_dict().items():
+            total[k] = total[k] + v.double() if v.is_floating_point() else v.clone()
+        sources.append({"file": p.name, "step": meta.get("step")})
+    reference = model.state_dict()
+    model.load_state_dict({k: (v / len(paths)).to(reference[k].dtype) if v.is_floating_point() else v
+                           for k, v in total.items()})
+    user_meta = {k: v for k, v in meta.items() if k not in (_CONFIG_KEY, _FORMAT_KEY)}
+    user_meta["averaged_from"] = json.dumps(sources)
+    return save_checkpoint(out, model, metadata=user_meta)
 
 
 def checkpoint_sha256(path: str | Path) -> str:
