@@ -58,6 +58,9 @@ def main() -> None:
                         help="long-vehicle augmentation: chance per moving labelled vehicle")
     parser.add_argument("--background-velocity-weight", type=float, default=0.0,
                         help="weight of a velocity loss towards 0 on static-world cells (0: off)")
+    parser.add_argument("--label-classes", default="car,pedestrian",
+                        help="comma-separated /gt/boxes classes the labels hold (car,parked_car,"
+                             "pedestrian: parked cars too, as a car detector would see them)")
     parser.add_argument("--init", type=Path, default=None,
                         help="start a new run from this checkpoint (fine-tuning)")
     args = parser.parse_args()
@@ -72,6 +75,7 @@ def main() -> None:
                          keep_checkpoints=args.keep_checkpoints,
                          loss_sweeps=args.loss_sweeps, stretch_prob=args.stretch_prob,
                          num_threads=args.threads,
+                         label_classes=tuple(c.strip() for c in args.label_classes.split(",")),
                          background_velocity_weight=args.background_velocity_weight)
     # The simulator writes KITTI-like reflectance in [0, 1], hence intensity_scale 1.
     model_config = None if args.init else ModelConfig(intensity_scale=1.0)

@@ -359,6 +359,14 @@ def test_training_on_a_simulated_log(tmp_path) -> None:
                       cache_dir=str(tmp_path / "cache"))
     r = train(cfg, [log], tmp_path / "run", model_config=_tiny_model(), progress=False)
     assert r.steps == 2 and all(np.isfinite(h["loss"]) for h in r.history)
+    # With parked_car among the label classes the parked cars become zero-velocity labels.
+    parked = LogCache(cache_log(log, tmp_path / "cache", CacheSpec(
+        label_classes=("car", "parked_car", "pedestrian"))))
+    speeds = [np.hypot(*parked.boxes(s).velocity.T) for s in range(len(parked))]
+    default = [np.hypot(*cache.boxes(s).velocity.T) for s in range(len(cache))]
+    extra = sum(map(len, speeds)) - sum(map(len, default))
+    extra_still = sum(int((v == 0).sum()) for v in speeds) - sum(int((v == 0).sum()) for v in default)
+    assert extra > 0 and extra == extra_still  # the added boxes are the parked cars, all at rest
 
 
 def test_reading_only_the_crop_disc_gives_the_same_batch(tiny_log, tmp_path) -> None:
@@ -478,3 +486,28 @@ def test_fine_tuning_starts_from_the_given_weights(tiny_log, tmp_path) -> None:
     moved = any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(),
                                                       start.state_dict().values()))
     assert moved  # and it trained from there
+
+
+def test_label_classes_choose_which_boxes_are_labels(tiny_log, tmp_path) -> None:
+    """`label_classes` with the dog: its boxes become labels (and its points are no longer
+    ignored); an empty or repeated class list is refused; the CLI option reaches the run."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+    from workbench.errors import ConfigError
+    from workbench.train import TrainConfig
+    from workbench.train.dataset import CacheSpec, LogCache, cache_log
+
+    c = LogCache(cache_log(tiny_log, tmp_path, CacheSpec(max_radius_m=30.0,
+                                                         label_classes=("car", "dog"))))
+    speeds = sorted(np.hypot(*c.boxes(6).velocity.T))
+    np.testing.assert_allclose(speeds, [1.5, 4.0], rtol=1e-6)
+    for bad in ((), ("car", "car"), ("car", "")):
+        with pytest.raises(ConfigError, match="label_classes"):
+            TrainConfig(label_classes=bad)
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(tiny_log), "--out", str(out), "--steps", "1",
+                                 "--batch", "1", "--sweeps", "3", "--crop-m", "8", "--quiet",
+                                 "--label-classes", "car, dog"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((out / "train_config.json").read_text())["label_classes"] == ["car", "dog"]

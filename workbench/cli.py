@@ -183,6 +183,10 @@ def train_cmd(
         0.0, "--background-velocity-weight",
         help="Weight of a velocity loss towards 0 on the static world's cells (0: the paper's "
              "loss, velocity only inside label boxes)."),
+    label_classes: str = typer.Option(
+        "car,pedestrian", "--label-classes",
+        help="Comma-separated box classes that are labels (others are unlabelled: ignored when "
+             "they move, static otherwise). Add parked_car for the simulator's parked cars."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
@@ -197,6 +201,7 @@ def train_cmd(
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
         stretch_prob=stretch_prob, background_velocity_weight=background_velocity_weight,
+        label_classes=tuple(c.strip() for c in label_classes.split(",")),
     )
     if init is not None:
         model_config = None  # the checkpoint's

@@ -102,6 +102,10 @@ class TrainConfig:
         if not self.background_velocity_weight >= 0:
             raise ConfigError(f"background_velocity_weight must be >= 0, got "
                               f"{self.background_velocity_weight}")
+        if (not self.label_classes or len(set(self.label_classes)) != len(self.label_classes)
+                or not all(isinstance(c, str) and c for c in self.label_classes)):
+            raise ConfigError(f"label_classes must be distinct, non-empty class names, got "
+                              f"{self.label_classes!r}")
         if not isinstance(self.label_source, LabelSource):
             raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
 
