@@ -137,13 +137,15 @@ def average_checkpoints(paths: list[str | Path], out: str | Path, *,
     out = Path(out)
     if len(paths) < 2:
         raise ConfigError(f"averaging needs at least two checkpoints, got {len(paths)}")
-    if len({p.resolve() for p in paths}) != len(paths):
+    resolved = {p.resolve() for p in paths}
+    if len(resolved) != len(paths):
         raise ConfigError("the same checkpoint is named twice: " + ", ".join(map(str, paths)))
-    if out.resolve() in {p.resolve() for p in paths}:
+    if out.resolve() in resolved:
         raise ConfigError(f"{out} is one of the inputs; write the average elsewhere")
     if out.exists() and not overwrite:
         raise OutputExistsError(f"{out} exists; pass overwrite=True (--force) to replace it")
     model, meta = load_checkpoint(paths[0])
+    dtypes = {k: v.dtype for k, v in model.state_dict().items()}
     total = {k: v.double() if v.is_floating_point() else v.clone()
              for k, v in model.state_dict().items()}
     sources = [{"file": paths[0].name, "step": meta.get("step")}]
@@ -155,8 +157,7 @@ def average_checkpoints(paths: list[str | Path], out: str | Path, *,
         for k, v in other.state_dict().items():
             total[k] = total[k] + v.double() if v.is_floating_point() else v.clone()
         sources.append({"file": p.name, "step": meta.get("step")})
-    reference = model.state_dict()
-    model.load_state_dict({k: (v / len(paths)).to(reference[k].dtype) if v.is_floating_point() else v
+    model.load_state_dict({k: (v / len(paths)).to(dtypes[k]) if v.is_floating_point() else v
                            for k, v in total.items()})
     user_meta = {k: v for k, v in meta.items() if k not in (_CONFIG_KEY, _FORMAT_KEY)}
     user_meta["averaged_from"] = json.dumps(sources)
