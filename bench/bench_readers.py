@@ -1,6 +1,6 @@
 """Sweep reading throughput vs plain mcap iteration, side by side, per chunk compression.
 
-    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 5]
+    .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 15]
         [--breakdown]
 
 For each of none / lz4 / zstd, writes a log of `--sweeps` PointCloud2 sweeps (32-byte points:
@@ -10,8 +10,11 @@ then times, interleaved `--repeat` times:
   readers:  `open_log(path).sweeps()` (read + CRC checks + decode + pose lookup, untwist off);
   crc:      the stock reader with `validate_crcs=True`, for information only.
 Prints sweeps/s (median wall clock) for both and the median of the per-repeat ratios
-readers/baseline (target >= 0.8), the same in CPU time (all threads), and readers against the
-stock reader with CRCs. The readers read ahead in a thread: on an idle machine that thread runs
+readers/baseline (target >= 0.8) with their quartiles, the same in CPU time (all threads), and
+readers against the stock reader with CRCs. Per-repeat wall ratios of the uncompressed log
+spread widely on the 2-core VM (0.58-1.06 in one 30-repeat run): a repeat in which both
+threads end up sharing one core falls towards the CPU ratio. Hence 15 repeats by default and
+the quartiles, so that one run's median says something. The readers read ahead in a thread: on an idle machine that thread runs
 on the second core and the wall ratio is the figure; on a loaded one (the load average is
 printed) both threads share what the scheduler gives this process, and the wall ratio falls
 towards the CPU ratio.
@@ -141,18 +144,23 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sweeps", type=int, default=50)
     ap.add_argument("--points", type=int, default=120_000)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--breakdown", action="store_true",
                     help="also print CPU ms/sweep of each stage (see `breakdown`)")
     args = ap.parse_args()
     print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), median of {args.repeat}; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs{_cpu_pressure()}")
     print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "
-          f"{'ratio':>6} {'cpu ratio':>10} {'vs mcap+crc':>12}")
+          f"{'ratio':>6} {'(quartiles)':>12} {'cpu ratio':>10} {'vs mcap+crc':>12}")
     with tempfile.TemporaryDirectory() as d:
         for comp in (Compression.NONE, Compression.LZ4, Compression.ZSTD):
             path = Path(d) / f"bench_{comp.name.lower()}.mcap"
             write_log(path, args.sweeps, args.points, comp)
+            # So that no writeback of the log just written runs during the repeats (it took
+            # 0.0-0.2 s and changed no median measurably, but it would share the cores).
+            t_sync = time.perf_counter()
+            os.sync()
+            synced = time.perf_counter() - t_sync
             base, ours, crc, n = [], [], [], 0
             for _ in range(args.repeat):
                 base.append(time_baseline(path))
@@ -161,13 +169,16 @@ def main() -> None:
                 crc.append(time_baseline(path, validate_crcs=True))
             assert n == args.sweeps, (n, args.sweeps)
             med = statistics.median
-            wall = med(b[0] / o[0] for b, o in zip(base, ours))
+            walls = [b[0] / o[0] for b, o in zip(base, ours)]
+            wall = med(walls)
+            q1, _, q3 = statistics.quantiles(walls, n=4) if len(walls) > 1 else (wall,) * 3
             cpu = med(b[1] / o[1] for b, o in zip(base, ours))
             vs_crc = med(c[0] / o[0] for c, o in zip(crc, ours))
             b = args.sweeps / med(w for w, _ in base)
             o = args.sweeps / med(w for w, _ in ours)
             print(f"{comp.name.lower():>11} {path.stat().st_size / 1e6:7.1f} {b:14.1f} {o:17.1f} "
-                  f"{wall:6.2f} {cpu:10.2f} {vs_crc:12.2f}")
+                  f"{wall:6.2f} {f'({q1:.2f}-{q3:.2f})':>12} {cpu:10.2f} {vs_crc:12.2f}"
+                  f"   (os.sync after writing: {synced:.1f} s)")
             if args.breakdown:
                 print(f"{'':>11} CPU ms/sweep: {breakdown(path, args.sweeps, args.repeat)}")
     print(f"load average at the end {os.getloadavg()[0]:.2f}{_cpu_pressure()}")
