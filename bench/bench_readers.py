@@ -12,12 +12,11 @@ then times, interleaved `--repeat` times:
 Prints sweeps/s (median wall clock) for both and the median of the per-repeat ratios
 readers/baseline (target >= 0.8) with their quartiles, the same in CPU time (all threads), and
 readers against the stock reader with CRCs. Per-repeat wall ratios of the uncompressed log
-spread widely on the 2-core VM (0.58-1.06 in one 30-repeat run): a repeat in which both
-threads end up sharing one core falls towards the CPU ratio. Hence 15 repeats by default and
-the quartiles, so that one run's median says something. The readers read ahead in a thread: on an idle machine that thread runs
-on the second core and the wall ratio is the figure; on a loaded one (the load average is
-printed) both threads share what the scheduler gives this process, and the wall ratio falls
-towards the CPU ratio.
+spread widely on the 2-core VM (0.58-1.06 in one 30-repeat run), hence 15 repeats by default
+and the quartiles, so that one run's median says something. The readers read ahead in a
+thread: on an idle machine that thread runs on the second core and the wall ratio is the
+figure; on a loaded one (the load average is printed) both threads share what the scheduler
+gives this process, and the wall ratio falls towards the CPU ratio.
 """
 
 from __future__ import annotations

@@ -145,9 +145,9 @@ def average_checkpoints(paths: list[str | Path], out: str | Path, *,
     if out.exists() and not overwrite:
         raise OutputExistsError(f"{out} exists; pass overwrite=True (--force) to replace it")
     model, meta = load_checkpoint(paths[0])
-    dtypes = {k: v.dtype for k, v in model.state_dict().items()}
-    total = {k: v.double() if v.is_floating_point() else v.clone()
-             for k, v in model.state_dict().items()}
+    state = model.state_dict()
+    dtypes = {k: v.dtype for k, v in state.items()}
+    total = {k: v.double() if v.is_floating_point() else v.clone() for k, v in state.items()}
     sources = [{"file": paths[0].name, "step": meta.get("step")}]
     for p in paths[1:]:
         other, meta = load_checkpoint(p)
