@@ -21,17 +21,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def simulate_logs(out_dir: Path, n_logs: int, first_seed: int = 0) -> list[Path]:
-    """`train`-preset logs `train_<seed>.mcap`; existing ones are kept (written atomically)."""
+def simulate_logs(out_dir: Path, n_logs: int, first_seed: int = 0, sensor: str | None = None
+                  ) -> list[Path]:
+    """`train`-preset logs `train_<seed>.mcap` (`train_<sensor>_<seed>.mcap` with another
+    sensor than the preset's HDL-64E); existing ones are kept (written atomically)."""
     from workbench.sim import preset_config, simulate_log
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for seed in range(first_seed, first_seed + n_logs):
-        path = out_dir / f"train_{seed:03d}.mcap"
+        path = out_dir / (f"train_{seed:03d}.mcap" if sensor is None
+                          else f"train_{sensor}_{seed:03d}.mcap")
         if not path.is_file():
             t0 = time.perf_counter()
-            simulate_log(preset_config("train", seed=seed), path)
+            simulate_log(preset_config("train", seed=seed, sensor=sensor), path)
             print(f"simulated {path.name} in {time.perf_counter() - t0:.0f} s", flush=True)
         paths.append(path)
     return paths
@@ -61,6 +64,10 @@ def main() -> None:
     parser.add_argument("--label-classes", default="car,pedestrian",
                         help="comma-separated /gt/boxes classes the labels hold (car,parked_car,"
                              "pedestrian: parked cars too, as a car detector would see them)")
+    parser.add_argument("--extra-logs", type=int, default=0,
+                        help="also train on this many logs of --extra-sensor (seeds after --logs')")
+    parser.add_argument("--extra-sensor", default="vlp32c", choices=["vlp32c", "os128"],
+                        help="sensor of the --extra-logs")
     parser.add_argument("--init", type=Path, default=None,
                         help="start a new run from this checkpoint (fine-tuning)")
     args = parser.parse_args()
@@ -69,6 +76,9 @@ def main() -> None:
     from workbench.train import TrainConfig, train
 
     logs = simulate_logs(args.run / "logs", args.logs)
+    if args.extra_logs:
+        logs += simulate_logs(args.run / "logs", args.extra_logs, first_seed=args.logs,
+                              sensor=args.extra_sensor)
     lr_step = args.lr_step or max(1, round(args.steps * 70_000 / 400_000))
     config = TrainConfig(steps=args.steps, lr=args.lr, lr_step_steps=lr_step, device=args.device,
                          checkpoint_every_steps=args.checkpoint_every,

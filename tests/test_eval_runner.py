@@ -82,12 +82,12 @@ def write_log(path: Path, *, n_sweeps: int = 3, gt: str = "points", ground_flags
             cloud["x"], cloud["y"], cloud["z"] = xyz.T
             cloud["intensity"] = 100.0
             w.write_ros2("/lidar", "sensor_msgs/msg/PointCloud2", pointcloud2(t_ns, "lidar", cloud), t_ns)
-            if gt == "points":
+            if gt in ("points", "both"):
                 out = g if ground_flags else g[list(point_gt_dtype().names)]
                 out = out[:-1] if drop_gt_row else out
                 w.write_ros2(POINTS_TOPIC, "sensor_msgs/msg/PointCloud2",
                              pointcloud2(t_ns, "lidar", np.ascontiguousarray(out)), t_ns)
-            elif gt == "boxes":
+            if gt in ("boxes", "both"):
                 w.write_json(BOXES_TOPIC, BOXES_SCHEMA_NAME, BOXES_SCHEMA,
                              boxes_to_json(t_ns, "lidar", boxes), t_ns)
             truth.append({"xyz": xyz, "gt": g})
@@ -281,3 +281,66 @@ def test_oracle_beats_zero_motion_on_a_tiny_simulated_benchmark_log(tmp_path):
     assert result.logs[0].scored == 4 and result.logs[0].ground_source == "estimated"
     assert zero.split_count[:, 1].sum() > 100
     assert oracle.epe_dynamic() < 0.2 * zero.epe_dynamic()
+
+
+class _GtObjects:
+    """A method that publishes the ground-truth movers as objects (centroid of their points,
+    their velocity, track id = instance id): the object metrics must call it perfect."""
+
+    name = "gt-objects"
+    meta: dict = {}
+
+    def reset(self) -> None:
+        self._frame = None
+
+    def predict(self, frame):
+        self._frame = frame
+        return np.zeros((len(frame.sweep), 2), np.float32)
+
+    def published_objects(self):
+        from workbench.frame import MotionObject
+
+        frame, self._frame = self._frame, None
+        if frame.gt is None:
+            return []
+        out = []
+        for oid in np.unique(frame.gt.instance_id[frame.gt.instance_id >= 0]):
+            rows = frame.gt.instance_id == oid
+            v = frame.gt.velocity[rows][0, :2]
+            if np.hypot(*v) >= 0.5:
+                c = frame.sweep.xyz[rows].mean(axis=0)
+                out.append(MotionObject(c, np.ones(3), 0.0, v.astype(np.float64), int(oid)))
+        return out
+
+
+def test_published_objects_are_scored_against_the_boxes(tmp_path):
+    """With /gt/points and /gt/boxes: the car and the dog are the movers of each scored sweep
+    (the parked car is not); perfect objects give precision, recall and MOTA 1, and the report
+    has the objects table."""
+    both = tmp_path / "both.mcap"
+    write_log(both, gt="both")
+    result = evaluate([both], [_GtObjects(), make_baseline("zero")], QUIET)
+    o = result.methods["gt-objects"].objects.summary()
+    assert result.methods["zero"].objects is None  # baselines publish no objects
+    assert (o["movers"], o["objects"], o["tp"], o["fp"], o["id_switches"]) == (4, 2, 4, 0, 0)
+    assert o["mota"] == 1.0 and o["velocity_error_mps"] == pytest.approx(0.0, abs=1e-5)
+    assert o["center_error_m"] < 0.5
+    md = (write_report(result, tmp_path / "out", plots=False)[0].parent / "results.md").read_text()
+    assert "| gt-objects | 2 (4) | 1.000 | 1.000 | 1.000 | 0 | 1.00 |" in md
+    data = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert data["methods"]["gt-objects"]["objects"]["tp"] == 4
+    off = evaluate([both], [_GtObjects()], EvalConfig(untwist=False, objects=None))
+    assert off.methods["gt-objects"].objects is None
+
+
+def test_a_checkpoint_publishes_objects_on_a_log_with_boxes(tmp_path):
+    """The model method runs annotate's object extraction and tracker on every sweep; the
+    ground-truth side counts the car and the dog in both scored sweeps, whatever it finds."""
+    from tests.model_helpers import small_model
+    from workbench.model import save_checkpoint
+
+    write_log(tmp_path / "b.mcap", gt="boxes")
+    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", small_model())
+    result = evaluate([tmp_path / "b.mcap"], build_methods({"tiny": ckpt}, []), QUIET)
+    o = result.methods["tiny"].objects.summary()
+    assert o["movers"] == 4 and o["tp"] + o["fn"] == 4 and o["sweeps"] == 2

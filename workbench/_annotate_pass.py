@@ -22,7 +22,7 @@ from workbench._write_behind import WriteBehind, read_ahead
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
-from workbench.objects import ObjectConfig, extract_objects, point_cell_index
+from workbench.objects import ObjectConfig, point_cell_index, published_objects
 from workbench.outputs import MotionChannelWriter
 from workbench.tracking import Tracker
 
@@ -161,16 +161,12 @@ class AfterModel:
 
     def frame(self, sweep: Sweep, step) -> MotionFrame:
         grid = self.grid
-        if step.reset:
-            self.tracker.reset()
         xyz = sweep.xyz
         # One cell lookup per point, shared by the projection and the objects' box heights.
         cells = point_cell_index(grid, xyz)
         dynamic = step.dynamic_prob >= self.objects.seg_threshold
         point_velocity, point_dynamic = _project(step.velocity, dynamic, cells)
-        objects = extract_objects(step.velocity, step.dynamic_prob, grid, xyz, self.objects,
-                                  point_cells=cells)
-        tracks = self.tracker.update_objects(sweep.t_ns, objects, sweep.world_from_sensor)
+        tracks = published_objects(step, sweep, grid, self.objects, self.tracker, cells)
         return MotionFrame(
             t_ns=sweep.t_ns, index=sweep.index, grid=grid, velocity=step.velocity,
             dynamic_prob=step.dynamic_prob, point_velocity=point_velocity,

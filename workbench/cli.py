@@ -278,10 +278,13 @@ def eval_cmd(
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG plots."),
     force: bool = typer.Option(False, "--force", help="Replace results already in --out."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
+    objects: bool = typer.Option(True, "--objects/--no-objects", help="Also score the moving "
+                                 "objects and tracks the checkpoints publish, on logs with /gt/boxes."),
 ):
     """Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
-    normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs."""
-    from workbench.eval import EvalConfig, MetricsConfig, run_eval
+    normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs; and the
+    checkpoints' moving objects and tracks (precision, recall, MOTA, ID switches)."""
+    from workbench.eval import EvalConfig, MetricsConfig, ObjectMetricsConfig, run_eval
     from workbench.eval import simulate_benchmark as simulate
     from workbench.model import default_weights_path
 
@@ -294,7 +297,8 @@ def eval_cmd(
     if not weights and default_weights_path().is_file():
         named = {"AMDNet-RNN": default_weights_path()}
     config = EvalConfig(metrics=MetricsConfig(period_s=period), warmup_sweeps=warmup,
-                        max_sweeps=max_sweeps, untwist=untwist, lidar_topic=lidar_topic)
+                        max_sweeps=max_sweeps, untwist=untwist, lidar_topic=lidar_topic,
+                        objects=ObjectMetricsConfig() if objects else None)
     chosen = [b.strip() for b in baselines.split(",") if b.strip()]
     logs = list(logs or [])
     if preset is not None and preset != "benchmark":

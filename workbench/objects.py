@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -33,12 +34,16 @@ from workbench.errors import ConfigError
 from workbench.frame import MotionObject
 from workbench.grid import GridConfig, cell_centers, metric_to_cell
 
+if TYPE_CHECKING:
+    from workbench.tracking import Tracker
+
 __all__ = [
     "ObjectConfig",
     "extract_objects",
     "min_area_rect",
     "point_cell_index",
     "points_in_box",
+    "published_objects",
 ]
 
 
@@ -234,6 +239,19 @@ def extract_objects(
         velocity_mps=v_mean,
         num_cells=count,
     ) for (centre, size_lw, yaw, v_mean, count), b, t in zip(boxes, bottom.tolist(), top.tolist())]
+
+
+def published_objects(step, sweep, grid: GridConfig, objects: ObjectConfig, tracker: "Tracker",
+                      cells: np.ndarray | None = None) -> list[MotionObject]:
+    """The moving objects annotate publishes for one model step (a `MotionStream` step result
+    of the `readers.Sweep` `sweep`): the boxes of `extract_objects`, then the tracker's confirmed
+    tracks seen in this sweep, with their track ids. The tracker restarts where the stream did
+    (`step.reset`). Annotate and eval's object metrics both call this."""
+    if step.reset:
+        tracker.reset()
+    found = extract_objects(step.velocity, step.dynamic_prob, grid, sweep.xyz, objects,
+                            point_cells=cells)
+    return tracker.update_objects(sweep.t_ns, found, sweep.world_from_sensor)
 
 
 @functools.lru_cache(maxsize=4)

@@ -8,6 +8,7 @@ from workbench.eval.baselines import (Baseline, EvalFrame, IcpConfig, IcpGlobal,
                                       Method, Oracle, PointGT, ZeroMotion, icp, make_baseline,
                                       oracle_velocity)
 from workbench.eval.metrics import FlowStats, MetricsConfig, class_group, point_flow, region_mask
+from workbench.eval.objects import ObjectMetricsConfig, ObjectStats, SweepObjects, TruthBox
 from workbench.eval.report import results_json, results_markdown, run_eval, write_report
 from workbench.eval.metrics import estimate_road
 from workbench.eval.runner import (EvalConfig, EvalResult, ModelMethod, build_methods, evaluate,
@@ -17,6 +18,7 @@ __all__ = [
     "Baseline", "EvalConfig", "EvalFrame", "EvalResult", "FlowStats", "IcpConfig", "IcpGlobal",
     "IcpPointwise", "Method", "MetricsConfig", "ModelMethod", "Oracle", "PointGT", "ZeroMotion",
     "build_methods", "class_group", "estimate_road", "evaluate", "gt_from_boxes", "icp",
-    "make_baseline", "oracle_velocity", "point_flow", "region_mask", "results_json",
+    "make_baseline", "ObjectMetricsConfig", "ObjectStats", "oracle_velocity", "SweepObjects",
+    "TruthBox", "point_flow", "region_mask", "results_json",
     "results_markdown", "run_eval", "simulate_benchmark", "write_report",
 ]

@@ -78,7 +78,41 @@ def results_markdown(result: EvalResult) -> str:
                  for m in names]
         lines.append(f"| **all {g}** | {g} | {g0.get('points', 0)} ({g0.get('dynamic_points', 0)}) | "
                      + " | ".join(cells) + " |")
+    lines += _objects_markdown(result)
     return "\n".join(lines) + "\n"
+
+
+def _objects_markdown(result: EvalResult) -> list[str]:
+    """The published objects and tracks against /gt/boxes (`workbench.eval.objects`)."""
+    scored = {name: r.objects.summary() for name, r in result.methods.items() if r.objects}
+    if not scored:
+        return []
+    cfg = next(r.objects.config for r in result.methods.values() if r.objects)
+    lines = [
+        "",
+        "Moving objects and tracks (what annotate publishes) against the ground-truth boxes:",
+        "",
+        "| Method | Movers (sweeps) | Precision | Recall | MOTA | ID switches | Tracks per mover "
+        "| Mostly tracked / lost | Centre error m | Velocity error m/s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, o in scored.items():
+        lines.append(
+            f"| {name} | {o['objects']} ({o['movers']}) | {_f(o['precision'])} | {_f(o['recall'])} "
+            f"| {_f(o['mota'])} | {o['id_switches']} | {_f(o['tracks_per_object'], 2)} "
+            f"| {_f(o['mostly_tracked'], 2)} / {_f(o['mostly_lost'], 2)} "
+            f"| {_f(o['center_error_m'], 2)} | {_f(o['velocity_error_mps'], 2)} |")
+    lines += [
+        "",
+        f"Movers: boxes with |v| >= {cfg.min_speed_mps:g} m/s, centre in the region and >= "
+        f"{cfg.min_points} LiDAR points; matched by BEV centre distance <= "
+        f"{cfg.match_distance_m:g} m (CLEAR-MOT: last sweep's match kept while it holds). "
+        f"Objects on other boxes moving >= {cfg.dont_care_mps:g} m/s count neither way. MOTA = "
+        "1 - (misses + false positives + ID switches) / mover-sweeps; tracks per mover = distinct "
+        f"track ids matched to one ground-truth object; mostly tracked / lost: matched in >= "
+        f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps.",
+    ]
+    return lines
 
 
 def _ground_sources(result: EvalResult) -> str:
@@ -122,6 +156,8 @@ def results_json(result: EvalResult) -> dict:
             "all": r.all.summary(), "no_road": r.no_road.summary(),
             "buckets_no_road": _buckets(r.no_road),
         }
+        if r.objects is not None:
+            methods[name]["objects"] = r.objects.summary()
     cfg = asdict(result.config)
     return _clean({"config": cfg, "logs": [asdict(lg) for lg in result.logs], "methods": methods})
 

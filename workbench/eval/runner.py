@@ -29,6 +29,7 @@ from readers.groundtruth import BOXES_TOPIC, CLASSES, POINTS_TOPIC, boxes_from_j
 from workbench.errors import DecodeError, InputError, SourceNotFoundError
 from workbench.eval.baselines import EvalFrame, Method, PointGT
 from workbench.eval.metrics import FlowStats, MetricsConfig, estimate_road, point_flow, region_mask
+from workbench.eval.objects import ObjectMetricsConfig, ObjectStats, SweepObjects, TruthBox
 
 __all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods", "simulate_benchmark",
            "evaluate", "gt_from_boxes"]
@@ -44,6 +45,7 @@ class EvalConfig:
     points_topic: str = POINTS_TOPIC
     boxes_topic: str = BOXES_TOPIC
     ground_cell_m: float = 1.0  # estimated ground height map (logs without is_ground)
+    objects: ObjectMetricsConfig | None = field(default_factory=ObjectMetricsConfig)  # None: off
 
 
 @dataclass
@@ -53,6 +55,7 @@ class MethodResult:
     no_road: FlowStats  # the same without road points
     ms_per_sweep: list[float] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
+    objects: ObjectStats | None = None  # methods that publish objects, on logs with /gt/boxes
 
     def timing(self) -> dict:
         ms = np.asarray(self.ms_per_sweep)
@@ -69,6 +72,7 @@ class LogReport:
     points: int = 0  # scored points in the region (all)
     gt_source: str = ""  # "points" or "boxes"
     ground_source: str = ""  # "is_ground" or "estimated"
+    boxes: bool = False  # the log has /gt/boxes: objects and tracks are scored
 
 
 @dataclass
@@ -142,8 +146,14 @@ class _GtStream:
         self._boxes: dict[int, list] = {}
         self._iter: Iterator | None = None
         self._head: tuple[int, PointGT] | None = None
+        self.has_boxes = config.boxes_topic in topics
+        self._box_iter: Iterator | None = None
+        self._box_head: tuple[int, list] | None = None
         if config.points_topic in topics:
             self._iter = (_points_gt(m.data) for _, _, m in source.iter_messages([config.points_topic]))
+            if self.has_boxes and config.objects is not None:  # for the object metrics
+                self._box_iter = (boxes_from_json(m.data) for _, _, m
+                                  in source.iter_messages([config.boxes_topic]))
             return
         for _, _, m in source.iter_messages([config.boxes_topic]):
             t_ns, _, boxes = boxes_from_json(m.data)
@@ -154,6 +164,25 @@ class _GtStream:
                 f"flow) or {config.boxes_topic!r} (boxes with velocity); the log has topics "
                 f"{sorted(topics)}")
         self.kind = "boxes"
+
+    def boxes(self, t_ns: int) -> list | None:
+        """The `/gt/boxes` of the sweep at `t_ns` (sweeps come in time order), None if none."""
+        if self.kind == "boxes":
+            return self._boxes.get(t_ns)
+        while self._box_iter is not None:
+            if self._box_head is None:
+                head = next(self._box_iter, None)
+                if head is None:
+                    self._box_iter = None
+                    return None
+                self._box_head = (head[0], head[2])
+            stamp, boxes = self._box_head
+            if stamp > t_ns:
+                return None
+            self._box_head = None
+            if stamp == t_ns:
+                return boxes
+        return None
 
     def get(self, t_ns: int, xyz: np.ndarray) -> PointGT | None:
         if self.kind == "boxes":
@@ -186,6 +215,8 @@ class ModelMethod:
         self.meta = dict(meta or {})
         self._stream = MotionStream(model, device=device)
         self._adapter = self._new_adapter()
+        self._tracker = self._new_tracker()
+        self._last = None  # (sweep, step) of the last predict
 
     @classmethod
     def from_checkpoint(cls, name: str, path: str | os.PathLike, device: str = "cpu") -> "ModelMethod":
@@ -202,6 +233,15 @@ class ModelMethod:
     def reset(self) -> None:
         self._stream.reset()
         self._adapter = self._new_adapter()
+        self._tracker = self._new_tracker()
+        self._last = None
+
+    @staticmethod
+    def _new_tracker():
+        from workbench.annotate import AnnotateConfig
+        from workbench.tracking import Tracker
+
+        return Tracker(AnnotateConfig().tracker)  # annotate's settings
 
     def _new_adapter(self):
         from workbench.inputs import InputAdapter
@@ -214,7 +254,22 @@ class ModelMethod:
 
         sw = frame.sweep
         result = self._stream.step(self._adapter(sw), sw.world_from_sensor, int(sw.t_ns))
+        self._last = (sw, result)
         return cell_values_at(self._stream.grid, result.velocity, sw.xyz[:, :2])
+
+    def published_objects(self) -> list:
+        """The objects annotate would publish for the last predicted sweep (its object
+        extraction and tracker, with annotate's default settings). Call it once per sweep, after
+        `predict`, for every sweep: the tracker needs them all."""
+        from workbench.annotate import AnnotateConfig
+        from workbench.objects import published_objects
+
+        if self._last is None:
+            raise InputError("published_objects() before predict()")
+        sweep, step = self._last
+        self._last = None
+        return published_objects(step, sweep, self._stream.grid, AnnotateConfig().objects,
+                                 self._tracker)
 
 
 # ---- the loop ----------------------------------------------------------------------------------
@@ -233,6 +288,7 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
         raise InputError("evaluate needs at least one log")
     results = {m.name: MethodResult(m.name, FlowStats(config.metrics), FlowStats(config.metrics),
                                     meta=dict(getattr(m, "meta", {}))) for m in methods}
+    publishers = {m.name for m in methods if hasattr(m, "published_objects")}
     reports = []
     period = config.metrics.period_s
     for log_path in logs:
@@ -242,6 +298,12 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
         report = LogReport(str(log_path))
         gt_stream = _GtStream(log_path, config)
         report.gt_source = gt_stream.kind
+        report.boxes = gt_stream.has_boxes and config.objects is not None
+        for name in publishers:
+            if report.boxes:
+                if results[name].objects is None:
+                    results[name].objects = ObjectStats(config.objects)
+                results[name].objects.new_log()
         for m in methods:
             m.reset()
         previous = None
@@ -268,10 +330,18 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
                     report.ground_source = "is_ground"
                 keep = mask & ~road
                 gt_flow = point_flow(gt.velocity, period)
+                truth = None
+                if report.boxes:
+                    boxes = gt_stream.boxes(sweep.t_ns)
+                    truth = None if boxes is None else _truth_boxes(boxes, gt, config.metrics)
             for m in methods:
                 t0 = time.perf_counter()
                 v = m.predict(frame)
                 ms = (time.perf_counter() - t0) * 1e3
+                if m.name in publishers:  # every sweep: the tracker needs them all
+                    published = m.published_objects()
+                    if scored and truth is not None and results[m.name].objects is not None:
+                        results[m.name].objects.add(truth, _in_region(published, config.metrics))
                 if not scored:
                     continue
                 v = np.asarray(v)
@@ -292,6 +362,25 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
                 on_sweep(str(log_path), report.sweeps)
         reports.append(report)
     return EvalResult(config, results, reports)
+
+
+def _truth_boxes(boxes, gt: PointGT, metrics: MetricsConfig) -> list[TruthBox]:
+    """A sweep's `/gt/boxes` for the object metrics, each with its LiDAR point count (points
+    whose ground-truth instance is the box's id) and whether its centre is in the region."""
+    ids, counts = np.unique(gt.instance_id[gt.instance_id >= 0], return_counts=True)
+    count_of = dict(zip(ids.tolist(), counts.tolist()))
+    centres = np.array([b.center[:2] for b in boxes], np.float64).reshape(-1, 2)
+    inside = region_mask(centres, metrics)
+    return [TruthBox(b.id, b.cls, (float(b.center[0]), float(b.center[1])),
+                     None if b.velocity is None else (float(b.velocity[0]), float(b.velocity[1])),
+                     count_of.get(b.id, 0), bool(inside[k])) for k, b in enumerate(boxes)]
+
+
+def _in_region(objects, metrics: MetricsConfig) -> SweepObjects:
+    """The published objects whose centre lies in the eval region."""
+    found = SweepObjects.from_motion_objects(objects)
+    keep = region_mask(found.center_xy, metrics)
+    return SweepObjects(found.center_xy[keep], found.velocity_xy[keep], found.track_id[keep])
 
 
 def build_methods(weights: dict[str, str | os.PathLike] | None = None,
