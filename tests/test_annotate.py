@@ -45,10 +45,12 @@ pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 # -- inputs -----------------------------------------------------------------------------------
 def _drive_log(path, *, n_sweeps=8, n_points=5000, compression=Compression.LZ4,
                chunk_size=4 * 1024 * 1024, poses=True, extras=False) -> Path:
-    """/tf_static + /tf (ego at SPEED_MPS along x) + /lidar ring clouds with per-point time, at
+    """/tf_static + /tf (ego at SPEED_MPS along x) + /lidar ring clouds (z 0.5 and 1.5 m in
+    turn) with per-point time, at
     T0 + 25 ms + k * 100 ms. `extras`: attachments, metadata, a schemaless channel, a channel
     without messages, a JSON channel (with a duplicated message) and a cloud without a pose."""
     cloud = ring_cloud(n_points, 2.0, with_time_ns=50_000_000)  # 16-20 B a point: >= 64 KiB
+    cloud["z"][1::2] = 1.5  # a wall 1 m tall, not a line: objects need points above their bottom
     with LogWriter(path, compression=compression, chunk_size=chunk_size) as w:
         if poses:
             w.write_ros2("/tf_static", TF, {"transforms": [transform_stamped(
@@ -390,10 +392,13 @@ def _log_with_a_flipped_byte(tmp_path):
 
 
 def test_corrupt_chunk_is_skipped_and_the_rest_annotated(tmp_path):
-    """One flipped byte inside a chunk: that chunk is lost, every other sweep is annotated."""
+    """One flipped byte inside a chunk: that chunk is lost, every other sweep is annotated. The
+    damage is named either way the reader finds it: a CRC mismatch, or LZ4 data that no longer
+    decompresses (which one depends on where the byte lands in the compressed stream)."""
     bad, _, _ = _log_with_a_flipped_byte(tmp_path)
     summary, frames = _annotate(bad, _checkpoint(tmp_path))
-    assert not summary.health_ok and "CRC" in summary.health
+    assert not summary.health_ok
+    assert "CRC" in summary.health or "does not decompress" in summary.health, summary.health
     assert 6 < summary.sweeps < 12
 
 

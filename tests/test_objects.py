@@ -79,12 +79,31 @@ def test_box_height_comes_from_the_highest_point_inside():
         [0.5, 0.2, -1.7],  # ground under the car
         [1.0, -0.5, -0.3],
         [-1.2, 0.4, 0.1],  # roof: the highest point inside
+        [-0.5, -0.3, -0.8],
         [2.6, 0.0, 1.5],  # a pole 0.6 m in front of the box: outside
         [0.0, 0.0, 5.0],  # above the grid's z range (a bridge): not something the model saw
     ])
     (obj,) = extract_objects(velocity, prob, GRID, xyz)
     assert obj.center_m[2] + obj.size_m[2] / 2 == pytest.approx(0.1)
     assert obj.center_m[2] - obj.size_m[2] / 2 == pytest.approx(-1.7)
+
+
+def test_a_cluster_without_a_body_above_the_road_is_dropped():
+    """Dynamic cells over road points only, or over no points at all, are no object; three
+    points 0.2 m or more above the lowest one inside make one (the body test)."""
+    velocity, prob = _frame([(_rect_mask(0.0, 0.0, 4.0, 2.0), (3.0, 0.0))])
+    road = np.array([[x, y, -1.8 + 0.03 * k] for k, (x, y) in
+                     enumerate([(-1.5, -0.5), (0.0, 0.5), (1.5, 0.0), (0.5, -0.8)])])
+    body = np.array([[-1.0, 0.2, -1.0], [0.3, -0.4, -0.5], [1.2, 0.6, -1.55]])
+    assert extract_objects(velocity, prob, GRID, road) == []
+    assert extract_objects(velocity, prob, GRID, np.empty((0, 3))) == []
+    assert extract_objects(velocity, prob, GRID, np.r_[road, body[:2]]) == []
+    (obj,) = extract_objects(velocity, prob, GRID, np.r_[road, body])  # -1.55 >= -1.8 + 0.2
+    assert obj.center_m[2] - obj.size_m[2] / 2 == pytest.approx(-1.8)
+    assert len(extract_objects(velocity, prob, GRID, road, ObjectConfig(min_body_points=0))) == 1
+    assert len(extract_objects(velocity, prob, GRID, None)) == 1  # no points: not tested
+    with pytest.raises(ConfigError):
+        ObjectConfig(min_body_points=-1)
 
 
 def test_default_height_without_points():

@@ -10,14 +10,23 @@ m/s over the ground. The grid geometry (cell centres, metres <-> cells) comes fr
 The clustering metric. DBSCAN sees each dynamic cell as (x, y, s*vx, s*vy), with `s` =
 `velocity_scale_s` (metres of position per m/s of velocity: the distance two cells drift apart in
 `s` seconds when their velocities differ by 1 m/s). Two neighbouring cells, 0.2 m apart, are still
-neighbours when `0.2^2 + (s*dv)^2 <= eps^2`; with the defaults (eps 0.45 m = 2.25 cells, s = 0.5 s)
-that is a velocity difference up to ~0.8 m/s, the paper's dynamic threshold. So one rigid object
-whose cells agree within a few tenths of a m/s stays one cluster (a 0.5 rad/s turn changes the
-velocity by only 0.1 m/s between neighbouring cells), while two objects that touch but move
-differently by more than ~0.8 m/s are split. eps = 2.25 cells reaches the diagonal neighbour
-(1.41 cells) and the next-but-one cell (2 cells), so a cluster survives single-cell holes in the
-segmentation. `dbscan_min_samples` = 4 cells (the cell itself included) keeps a lone noisy cell
-from seeding a cluster; `min_cells` drops clusters smaller than a small pedestrian's footprint.
+neighbours when `0.2^2 + (s*dv)^2 <= eps^2`; with the defaults (eps 0.45 m = 2.25 cells, s = 0.25 s)
+that is a velocity difference up to ~1.6 m/s. The model's cells on one object scatter by about
+that much (its matched objects are 1.5-2.5 m/s off on the validation logs), and s = 0.5 s (a
+0.8 m/s limit, the paper's dynamic threshold) split one mover into 2.8 tracks on average there;
+0.25 s gives 1.9 (`docs/NOTES.md`, Objects). A rigid turn changes the velocity by only 0.1 m/s
+between neighbouring cells; two objects that touch but move differently by more than ~1.6 m/s
+are split. eps = 2.25 cells reaches the diagonal neighbour (1.41 cells) and the next-but-one cell
+(2 cells), so a cluster survives single-cell holes in the segmentation. `dbscan_min_samples` = 4
+cells (the cell itself included) keeps a lone noisy cell from seeding a cluster; `min_cells`
+drops clusters smaller than a small pedestrian's footprint.
+
+The body test. A moving thing stands above the road: a cluster whose box holds fewer than
+`min_body_points` LiDAR points at least `body_clearance_m` above the box's bottom (its lowest
+point, the ground under it) is dropped. The segmentation's false positives on the road surface,
+and clusters over cells without points, have no such points; on the validation logs this test
+removed 73 % of the false objects and 15 % of the found movers (`docs/NOTES.md`, Objects). It
+needs the sweep's points: without `xyz` nothing is dropped by it.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ class ObjectConfig:
     `min_speed_mps`: a cluster whose mean speed is below this is dropped (the segmentation called
     it dynamic, the velocity head says it stands still); it also decides when a box's yaw is
     flipped to agree with its velocity.
+    `min_body_points` / `body_clearance_m`: the body test (module docstring); 0 points turns it off.
     Heights: the box spans the LiDAR points inside it that lie within the grid's z range: the top
     is the highest one, the bottom the lowest one (normally the ground under the object). Without
     points (no `xyz`, or an empty box) the box is `default_height_m` tall, standing on
@@ -64,9 +74,11 @@ class ObjectConfig:
     seg_threshold: float = 0.5
     dbscan_eps_m: float = 0.45
     dbscan_min_samples: int = 4
-    velocity_scale_s: float = 0.5
+    velocity_scale_s: float = 0.25
     min_cells: int = 4
     min_speed_mps: float = 0.5
+    min_body_points: int = 3
+    body_clearance_m: float = 0.2
     default_height_m: float = 1.5
     default_bottom_z_m: float = -1.8
     min_height_m: float = 0.2
@@ -77,6 +89,9 @@ class ObjectConfig:
         for name in ("dbscan_eps_m", "velocity_scale_s", "default_height_m", "min_height_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.min_body_points < 0 or not self.body_clearance_m >= 0:
+            raise ConfigError(f"min_body_points and body_clearance_m must be >= 0, got "
+                              f"{self.min_body_points} and {self.body_clearance_m}")
         if self.dbscan_min_samples < 1 or self.min_cells < 1:
             raise ConfigError(f"dbscan_min_samples and min_cells must be >= 1, got "
                               f"{self.dbscan_min_samples} and {self.min_cells}")
@@ -231,7 +246,11 @@ def extract_objects(
     boxes = [(centres[b], sizes[b], float(yaws[b]), v_mean, count)
              for b, (v_mean, count) in enumerate(kept)]
 
-    bottom, top = _heights(grid, xyz, point_cells, boxes, config)
+    bottom, top, body = _heights(grid, xyz, point_cells, boxes, config)
+    if xyz is not None and config.min_body_points > 0:
+        keep = np.flatnonzero(body >= config.min_body_points)
+        boxes = [boxes[b] for b in keep]
+        bottom, top = bottom[keep], top[keep]
     return [MotionObject(
         center_m=np.array([centre[0], centre[1], 0.5 * (b + t)]),
         size_m=np.array([size_lw[0], size_lw[1], t - b]),
@@ -263,9 +282,10 @@ def _cell_centers(grid: GridConfig) -> np.ndarray:
 
 
 def _heights(grid: GridConfig, xyz: np.ndarray | None, cells: np.ndarray | None, boxes: list,
-             config: ObjectConfig) -> tuple[np.ndarray, np.ndarray]:
+             config: ObjectConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(B,) bottom and top z of each box: the lowest and highest point inside it that the model
-    saw (inside the grid's extent and z range), the defaults for a box without such points.
+    saw (inside the grid's extent and z range), the defaults for a box without such points; and
+    (B,) its body points: those at least `body_clearance_m` above that bottom (0 without points).
 
     Vectorised over boxes: each box tests only the points in the cells under its bounding
     rectangle (found by binary search in the points sorted by cell, one search per cell row),
@@ -274,8 +294,9 @@ def _heights(grid: GridConfig, xyz: np.ndarray | None, cells: np.ndarray | None,
     B, W = len(boxes), grid.W
     bottom = np.full(B, config.default_bottom_z_m)
     top = np.full(B, config.default_bottom_z_m + config.default_height_m)
+    body = np.zeros(B, np.int64)
     if xyz is None:
-        return bottom, top
+        return bottom, top, body
     xyz = np.asarray(xyz)[:, :3]
     cells = point_cell_index(grid, xyz) if cells is None else cells
     centre = np.array([b[0] for b in boxes])  # (B, 2)
@@ -299,7 +320,7 @@ def _heights(grid: GridConfig, xyz: np.ndarray | None, cells: np.ndarray | None,
     z = xyz[cand, 2]
     cand = cand[(z >= grid.z_min_m) & (z < grid.z_max_m)]
     if not len(cand):
-        return bottom, top
+        return bottom, top, body
     cand = cand[np.argsort(cells[cand], kind="stable")]
     sorted_cells = cells[cand]
     a, e = np.searchsorted(sorted_cells, seg_lo), np.searchsorted(sorted_cells, seg_hi)
@@ -318,7 +339,9 @@ def _heights(grid: GridConfig, xyz: np.ndarray | None, cells: np.ndarray | None,
     found = np.isfinite(low)
     bottom[found] = low[found]
     top[found] = np.maximum(high[found], low[found] + config.min_height_m)
-    return bottom, top
+    in_box, in_z = pair_box[inside], pts[inside, 2]
+    np.add.at(body, in_box[in_z >= low[in_box] + config.body_clearance_m], 1)
+    return bottom, top, body
 
 
 def _cell_index(grid: GridConfig, xy: np.ndarray) -> np.ndarray:
