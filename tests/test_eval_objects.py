@@ -95,14 +95,14 @@ def test_dont_care_boxes_count_neither_way_but_static_ones_are_false_positives()
         mover(3, 25, 5, points=2),  # hardly seen: don't care
         mover(4, 30, 0, in_region=False),  # centre outside the region: don't care
         mover(5, 15, 8, (0.0, 0.0), cls="parked_car"),  # static: an object there is wrong
-        TruthBox(6, "car", (35.0, -5.0), None, 80, True),  # velocity unknown: ignored
+        TruthBox(6, "car", (35.0, -5.0), None, 80, True),  # velocity unknown: don't care
     ]
     assert [b.object_id for b in s.movers(truth)[0]] == [1]
-    assert [b.object_id for b in s.movers(truth)[1]] == [2, 3, 4]
+    assert [b.object_id for b in s.movers(truth)[1]] == [2, 3, 4, 6]
     s.add(truth, published((10, 0, 5, 0, 1), (20, 0, 1, 0, 2), (25, 5, 5, 0, 3), (30, 0, 5, 0, 4),
-                           (15, 8, 2, 0, 5), (35, -5, 2, 0, 6)))
-    o = s.summary()
-    assert (o["tp"], o["fn"], o["fp"], o["dont_care"]) == (1, 0, 2, 3)
+                           (15, 8, 2, 0, 5), (35, -5, 2, 0, 6), (5, -20, 3, 0, 7)))
+    o = s.summary()  # the parked car's object and the one on nothing are false
+    assert (o["tp"], o["fn"], o["fp"], o["dont_care"]) == (1, 0, 2, 4)
     assert o["precision"] == pytest.approx(1 / 3) and o["movers"] == 1
 
 

@@ -8,10 +8,10 @@ then the CLEAR-MOT counts are accumulated over the sweeps of each log.
 - **Ground-truth movers** of a sweep: `/gt/boxes` with a known velocity of at least
   `min_speed_mps` over the ground (the Threeway EPE's dynamic threshold), centre inside the
   eval region, and at least `min_points` LiDAR points of the sweep (fewer cannot be seen).
-- **Don't-care boxes**: every other box with a known velocity of at least `dont_care_mps` (a
-  mover slower than the threshold, hardly seen, or just outside the region). A published object
-  matched to one of them is neither a hit nor a false positive. Static boxes (parked cars) and
-  the static world are not don't-care: an object there is a false positive.
+- **Don't-care boxes**: every other box moving at least `dont_care_mps` (a mover slower than
+  the threshold, hardly seen, or just outside the region), and boxes whose velocity is unknown.
+  A published object matched to one of them is neither a hit nor a false positive. Static boxes
+  (parked cars) and the static world are not don't-care: an object there is a false positive.
 - **Matching** (CLEAR-MOT, Bernardin & Stiefelhagen 2008): a ground-truth mover keeps last
   sweep's track when that track is published again within `match_distance_m`; the rest are
   assigned by Hungarian matching on the BEV centre distance, gated at `match_distance_m` (2 m,
@@ -122,7 +122,8 @@ class ObjectStats:
         cfg = self.config
         movers, dont_care = [], []
         for b in truth:
-            if b.velocity_xy is None:
+            if b.velocity_xy is None:  # not known to move, nor known to stand still
+                dont_care.append(b)
                 continue
             speed = math.hypot(*b.velocity_xy)
             if speed >= cfg.min_speed_mps and b.in_region and b.points >= cfg.min_points:

@@ -107,7 +107,8 @@ def _objects_markdown(result: EvalResult) -> list[str]:
         f"Movers: boxes with |v| >= {cfg.min_speed_mps:g} m/s, centre in the region and >= "
         f"{cfg.min_points} LiDAR points; matched by BEV centre distance <= "
         f"{cfg.match_distance_m:g} m (CLEAR-MOT: last sweep's match kept while it holds). "
-        f"Objects on other boxes moving >= {cfg.dont_care_mps:g} m/s count neither way. MOTA = "
+        f"Objects on other boxes moving >= {cfg.dont_care_mps:g} m/s (or of unknown velocity) "
+        "count neither way. MOTA = "
         "1 - (misses + false positives + ID switches) / mover-sweeps; tracks per mover = distinct "
         f"track ids matched to one ground-truth object; mostly tracked / lost: matched in >= "
         f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps.",

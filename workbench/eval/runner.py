@@ -13,6 +13,11 @@ otherwise it is estimated per sweep: the ground height of a 1 m BEV cell is the 
 within the 3 x 3 cells around it (a min-z height map), and points less than `road_height_m`
 above it are road. Sweeps before `warmup_sweeps` (no previous sweep for ICP, no history for the
 model) and sweeps without ground truth are run but not scored.
+
+Objects: on a log with `/gt/boxes` (and `EvalConfig.objects` set), a method that publishes
+objects (`published_objects()`, the checkpoints: annotate's object step and tracker) is asked for
+them after every sweep, and the scored sweeps' objects in the region are matched to the boxes
+(`workbench.eval.objects`).
 """
 
 from __future__ import annotations
@@ -338,9 +343,9 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
                 t0 = time.perf_counter()
                 v = m.predict(frame)
                 ms = (time.perf_counter() - t0) * 1e3
-                if m.name in publishers:  # every sweep: the tracker needs them all
+                if report.boxes and m.name in publishers:  # every sweep: the tracker needs them all
                     published = m.published_objects()
-                    if scored and truth is not None and results[m.name].objects is not None:
+                    if scored and truth is not None:
                         results[m.name].objects.add(truth, _in_region(published, config.metrics))
                 if not scored:
                     continue
