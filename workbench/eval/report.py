@@ -87,7 +87,10 @@ def _objects_markdown(result: EvalResult) -> list[str]:
     scored = {name: r.objects.summary() for name, r in result.methods.items() if r.objects}
     if not scored:
         return []
+    from workbench.tracking import TrackerConfig
+
     cfg = next(r.objects.config for r in result.methods.values() if r.objects)
+    min_hits = TrackerConfig().min_hits  # annotate's (`AnnotateConfig.tracker`)
     lines = [
         "",
         "Moving objects and tracks (what annotate publishes) against the ground-truth boxes:",
@@ -111,7 +114,9 @@ def _objects_markdown(result: EvalResult) -> list[str]:
         "count neither way. MOTA = "
         "1 - (misses + false positives + ID switches) / mover-sweeps; tracks per mover = distinct "
         f"track ids matched to one ground-truth object; mostly tracked / lost: matched in >= "
-        f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps.",
+        f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps. Annotate publishes a "
+        f"track once it has {min_hits} detections, so a log's first {min_hits - 1} sweeps have "
+        "no objects.",
     ]
     return lines
 
