@@ -65,7 +65,8 @@ def main() -> None:
                         help="comma-separated /gt/boxes classes the labels hold (car,parked_car,"
                              "pedestrian: parked cars too, as a car detector would see them)")
     parser.add_argument("--extra-logs", type=int, default=0,
-                        help="also train on this many logs of --extra-sensor (their seeds follow the --logs ones)")
+                        help="also train on this many logs of --extra-sensor (their seeds "
+                             "follow the --logs ones)")
     parser.add_argument("--extra-sensor", default="vlp32c", choices=["vlp32c", "os128"],
                         help="sensor of the --extra-logs")
     parser.add_argument("--init", type=Path, default=None,
