@@ -139,6 +139,31 @@ def gt_from_boxes(xyz: np.ndarray, boxes) -> PointGT:
     return PointGT(vel, inst, cls, valid, None)
 
 
+class _Lockstep:
+    """Items of a time-ordered stream of (stamp, item), asked for at increasing times: `at(t)`
+    skips the items stamped before t and returns the one stamped t, or None (a later one waits
+    for its own time)."""
+
+    def __init__(self, items: Iterator) -> None:
+        self._items: Iterator | None = items
+        self._head: tuple | None = None
+
+    def at(self, t_ns: int):
+        while self._items is not None:
+            if self._head is None:
+                self._head = next(self._items, None)
+                if self._head is None:
+                    self._items = None
+                    return None
+            stamp, item = self._head
+            if stamp > t_ns:
+                return None
+            self._head = None
+            if stamp == t_ns:
+                return item
+        return None
+
+
 class _GtStream:
     """Ground truth of each sweep time from a log-time-ordered channel, read in lockstep."""
 
@@ -149,16 +174,14 @@ class _GtStream:
         topics = {c.topic for c in source.channels.values()}
         self.kind = "points"
         self._boxes: dict[int, list] = {}
-        self._iter: Iterator | None = None
-        self._head: tuple[int, PointGT] | None = None
+        self._points = self._box_stream = _Lockstep(iter(()))
         self.has_boxes = config.boxes_topic in topics
-        self._box_iter: Iterator | None = None
-        self._box_head: tuple[int, list] | None = None
         if config.points_topic in topics:
-            self._iter = (_points_gt(m.data) for _, _, m in source.iter_messages([config.points_topic]))
+            self._points = _Lockstep(_points_gt(m.data) for _, _, m
+                                     in source.iter_messages([config.points_topic]))
             if self.has_boxes and config.objects is not None:  # for the object metrics
-                self._box_iter = (boxes_from_json(m.data) for _, _, m
-                                  in source.iter_messages([config.boxes_topic]))
+                self._box_stream = _Lockstep((t, boxes) for t, _, boxes in (
+                    boxes_from_json(m.data) for _, _, m in source.iter_messages([config.boxes_topic])))
             return
         for _, _, m in source.iter_messages([config.boxes_topic]):
             t_ns, _, boxes = boxes_from_json(m.data)
@@ -174,38 +197,13 @@ class _GtStream:
         """The `/gt/boxes` of the sweep at `t_ns` (sweeps come in time order), None if none."""
         if self.kind == "boxes":
             return self._boxes.get(t_ns)
-        while self._box_iter is not None:
-            if self._box_head is None:
-                head = next(self._box_iter, None)
-                if head is None:
-                    self._box_iter = None
-                    return None
-                self._box_head = (head[0], head[2])
-            stamp, boxes = self._box_head
-            if stamp > t_ns:
-                return None
-            self._box_head = None
-            if stamp == t_ns:
-                return boxes
-        return None
+        return self._box_stream.at(t_ns)
 
     def get(self, t_ns: int, xyz: np.ndarray) -> PointGT | None:
         if self.kind == "boxes":
             boxes = self._boxes.get(t_ns)
             return None if boxes is None else gt_from_boxes(xyz, boxes)
-        while self._iter is not None:
-            if self._head is None:
-                self._head = next(self._iter, None)
-                if self._head is None:
-                    self._iter = None
-                    return None
-            stamp, gt = self._head
-            if stamp > t_ns:
-                return None
-            self._head = None
-            if stamp == t_ns:
-                return gt
-        return None
+        return self._points.at(t_ns)
 
 
 # ---- the model as a method ---------------------------------------------------------------------
@@ -218,8 +216,11 @@ class ModelMethod:
 
         self.name = name
         self.meta = dict(meta or {})
+        from workbench.annotate import AnnotateConfig
+
         self._stream = MotionStream(model, device=device)
         self._adapter = self._new_adapter()
+        self._post = AnnotateConfig()  # annotate's object and tracker settings
         self._tracker = self._new_tracker()
         self._last = None  # (sweep, step) of the last predict
 
@@ -241,12 +242,10 @@ class ModelMethod:
         self._tracker = self._new_tracker()
         self._last = None
 
-    @staticmethod
-    def _new_tracker():
-        from workbench.annotate import AnnotateConfig
+    def _new_tracker(self):
         from workbench.tracking import Tracker
 
-        return Tracker(AnnotateConfig().tracker)  # annotate's settings
+        return Tracker(self._post.tracker)
 
     def _new_adapter(self):
         from workbench.inputs import InputAdapter
@@ -266,15 +265,13 @@ class ModelMethod:
         """The objects annotate would publish for the last predicted sweep (its object
         extraction and tracker, with annotate's default settings). Call it once per sweep, after
         `predict`, for every sweep: the tracker needs them all."""
-        from workbench.annotate import AnnotateConfig
         from workbench.objects import published_objects
 
         if self._last is None:
             raise InputError("published_objects() before predict()")
         sweep, step = self._last
         self._last = None
-        return published_objects(step, sweep, self._stream.grid, AnnotateConfig().objects,
-                                 self._tracker)
+        return published_objects(step, sweep, self._stream.grid, self._post.objects, self._tracker)
 
 
 # ---- the loop ----------------------------------------------------------------------------------
