@@ -238,6 +238,72 @@ def test_changed_output_is_redone(tmp_path, ckpt):
     assert sha256_of(str(out)) == first.jobs[0]["output_sha256"]
 
 
+def _stream(refs, root: Path, ckpt: str, ledger) -> "PlanStream":
+    from workbench.batch.plan import PlanStream
+    from workbench.batch.store import open_store
+
+    return PlanStream(refs, store=open_store(str(root / "out")), ledger=ledger, weights=ckpt,
+                      checkpoint_sha256="c" * 64, config=AnnotateConfig())
+
+
+def test_jobs_are_planned_as_their_inputs_are_hashed(tmp_path, ckpt):
+    """Inputs with a cached digest are planned at once while a later, large one is still being
+    hashed, and jobs are released in the order of the sources: an input still hashing holds
+    back the ones after it, so the dispatch order and the name a duplicate gets are those of a
+    whole plan."""
+    from workbench.batch.ledger import Ledger
+    from workbench.batch.sources import resolve_sources
+
+    logs = make_logs(tmp_path / "logs", 2)
+    big = tmp_path / "big" / "big.mcap"  # not a log; its job fails later, its hash takes ~1 s
+    big.parent.mkdir()
+    with open(big, "wb") as f:
+        f.truncate(256 << 20)  # sparse: no disk, all the hashing's CPU
+    ledger = Ledger(tmp_path / "state")
+    try:
+        small = resolve_sources([str(p) for p in logs])
+        assert [p.job.input_uri for p in _stream(small, tmp_path, ckpt, ledger)] == \
+            [str(p) for p in logs]  # hashed and cached
+        last = resolve_sources([str(p) for p in logs] + [str(big)])
+        stream = _stream(last, tmp_path, ckpt, ledger)
+        assert [p.job.input_uri for p in stream.poll(0)] == [str(p) for p in logs]
+        assert stream.remaining == 1
+        assert [p.job.input_uri for p in stream] == [str(big)]
+        first = resolve_sources([str(big)] + [str(p) for p in logs])
+        big_digest = ledger.cached_digest(str(big), first[0].stamp)
+        ledger.db.execute("DELETE FROM digests WHERE uri=?", (str(big),))
+        stream = _stream(first, tmp_path, ckpt, ledger)
+        assert stream.poll(0) == [] and stream.remaining == 3
+        planned = list(stream)
+        assert [p.job.input_uri for p in planned] == [str(big)] + [str(p) for p in logs]
+        assert planned[0].job.input_sha256 == big_digest == sha256_of(str(big))
+    finally:
+        ledger.close()
+
+
+def test_an_input_that_cannot_be_hashed_is_reported_and_the_rest_planned(tmp_path, ckpt):
+    """A log that vanished between listing and hashing gets no job; the others are planned, and
+    the stream says which input and why."""
+    from workbench.batch.sources import LogRef, resolve_sources
+
+    logs = make_logs(tmp_path / "logs", 2)
+    refs = resolve_sources([str(logs[0])]) + [LogRef(str(tmp_path / "gone.mcap"), "1:1")] + \
+        resolve_sources([str(logs[1])])
+    stream = _stream(refs, tmp_path, ckpt, None)
+    assert [p.job.input_uri for p in stream] == [str(logs[0]), str(logs[1])]
+    assert [u.input_uri for u in stream.unreadable] == [str(tmp_path / "gone.mcap")]
+    assert "FileNotFoundError" in stream.unreadable[0].error
+
+
+def test_a_folder_named_like_a_log_is_not_a_log(tmp_path):
+    """Expanding a source folder takes the *.mcap files, not folders named *.mcap."""
+    from workbench.batch.sources import resolve_sources
+
+    logs = make_logs(tmp_path / "logs", 1)
+    (tmp_path / "logs" / "extracted.mcap").mkdir()
+    assert [r.uri for r in resolve_sources([str(tmp_path / "logs")])] == [str(logs[0])]
+
+
 def test_job_key_follows_model_config_and_input():
     """The key changes with the input, checkpoint, config or version, not with the device."""
     base = job_key("a" * 64, "b" * 64, AnnotateConfig(), "0.1.0")

@@ -51,6 +51,7 @@ def print_report(report) -> None:
         for j in report.jobs:
             table.add_row(j["input"], j["key"], j["output"], j["action"], j["status"])
         console.print(table)
+        _print_unreadable(console, report)
         return
     table = Table(title=f"batch -> {report.out}")
     for col in ("input", "status", "attempts", "sweeps", "error"):
@@ -67,8 +68,22 @@ def print_report(report) -> None:
                   f"attempts run on {report.workers} {report.engine} workers (started in "
                   f"{report.engine_start_s:.1f} s); {report.sweeps} sweeps in "
                   f"{report.seconds:.1f} s ({report.sweeps_per_s:.1f} sweeps/s)")
+    _print_unreadable(console, report)
     if report.report_path:
         console.print(f"report: {report.report_path}")
+
+
+def _print_unreadable(console: Console, report) -> None:
+    if report.duplicates:
+        console.print(f"{report.duplicates} inputs had the bytes of an earlier one: one output "
+                      f"serves both")
+    if report.unreadable:
+        table = Table(title="unreadable inputs (no job: could not be read to hash them)")
+        table.add_column("input")
+        table.add_column("error")
+        for u in report.unreadable:
+            table.add_row(u["input"], u["error"][:120])
+        console.print(table)
 
 
 def print_status(status) -> None:

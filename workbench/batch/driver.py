@@ -12,6 +12,10 @@ The driver is the only writer of the ledger. Retry policy per outcome:
 - a bug (any other exception): failed with its traceback; the batch goes on, and the
   report and exit status say so loudly.
 
+Jobs are dispatched as they are planned (`PlanStream`): the workers start on the first logs
+while the digests of later ones are still being computed. An input that cannot be read to
+hash it gets no job; the report lists it under `unreadable` and the batch is not ok.
+
 Killed with -9 at any point, the next run finds the jobs left `running`, puts them back to
 pending, and the plan skips or adopts every job whose output and sidecar are published.
 """
@@ -30,7 +34,7 @@ from typing import Callable, Sequence
 from workbench.annotate import AnnotateConfig
 from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status
 from workbench.batch.ledger import Ledger, LEDGER_NAME
-from workbench.batch.plan import Action, PlannedJob, plan_jobs, resolve_weights
+from workbench.batch.plan import Action, PlannedJob, PlanStream, resolve_weights
 from workbench.batch.sources import is_s3, resolve_sources
 from workbench.batch.store import default_state_dir, open_store
 from workbench.batch.worker import fault_env
@@ -108,6 +112,8 @@ class BatchReport:
     engine_start_s: float = 0.0  # starting the workers and loading their models (one-off)
     sweeps: int = 0  # annotated this run
     jobs: list[dict] = field(default_factory=list)
+    duplicates: int = 0  # inputs with the same bytes as an earlier one (one output serves both)
+    unreadable: list[dict] = field(default_factory=list)  # {"input", "error"}: no job, not ok
     report_path: str = ""
 
     @property
@@ -116,7 +122,8 @@ class BatchReport:
 
     @property
     def ok(self) -> bool:
-        return all(j["status"] == Status.DONE.value for j in self.jobs) or self.dry_run
+        return (all(j["status"] == Status.DONE.value for j in self.jobs) or self.dry_run) \
+            and not self.unreadable
 
     def to_json(self) -> str:
         return json.dumps({**asdict(self), "sweeps_per_s": self.sweeps_per_s, "ok": self.ok},
@@ -168,13 +175,22 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
         if not config.dry_run:
             ledger.requeue_interrupted()
             _clean_staging(config.out)
-        plan = plan_jobs(refs, store=store, ledger=ledger, weights=weights,
-                         checkpoint_sha256=ckpt_sha, config=config.annotate,
-                         force=config.force, retry_failed=config.retry_failed,
-                         write=not config.dry_run, digest_threads=config.digest_threads)
+        stream = PlanStream(refs, store=store, ledger=ledger, weights=weights,
+                            checkpoint_sha256=ckpt_sha, config=config.annotate,
+                            force=config.force, retry_failed=config.retry_failed,
+                            write=not config.dry_run, threads=config.digest_threads)
         report = BatchReport(out=store.uri_root, engine=config.engine.value,
                              workers=config.workers or 0, dry_run=config.dry_run,
-                             started_at=t0, total=len(plan))
+                             started_at=t0, total=len(refs))
+        try:
+            if config.dry_run:
+                plan = list(stream)
+            else:
+                plan = _dispatch(stream, config, ledger, weights, report, progress)
+        finally:
+            stream.close()
+        report.total, report.duplicates = len(plan), stream.duplicates
+        report.unreadable = [{"input": u.input_uri, "error": u.error} for u in stream.unreadable]
         for p in plan:
             report.actions[p.action.value] = report.actions.get(p.action.value, 0) + 1
         if config.dry_run:
@@ -182,7 +198,6 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
                             "output": p.job.output_name, "action": p.action.value,
                             "status": p.previous or Status.PENDING.value} for p in plan]
         else:
-            _dispatch(plan, config, ledger, weights, report, progress)
             report.jobs = _job_rows(ledger, [p.job.key for p in plan])
             for j in report.jobs:
                 report.counts[j["status"]] = report.counts.get(j["status"], 0) + 1
@@ -210,32 +225,49 @@ def _job_rows(ledger: Ledger, keys: list[str]) -> list[dict]:
     return rows
 
 
-def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights: str,
-              report: BatchReport, progress) -> None:
-    prog = BatchProgress(total=len(plan))
+def _dispatch(stream: PlanStream, cfg: BatchConfig, ledger: Ledger, weights: str,
+              report: BatchReport, progress) -> list[PlannedJob]:
+    """Runs the jobs of `stream` as they are planned; returns the whole plan."""
+    plan: list[PlannedJob] = []
+    prog = BatchProgress(total=len(stream.refs))
     queue: list[tuple[float, int, Job]] = []  # (not before, order, job)
-    for i, p in enumerate(plan):
-        if p.action in (Action.SKIP_DONE, Action.ADOPT):
-            prog.done += 1
-            prog.skipped += 1
-        elif p.action is Action.SKIP_FAILED:
-            prog.failed += 1
-        else:
-            ledger.upsert_pending(p.job)
-            if p.previous in (Status.DONE.value, Status.FAILED.value, Status.QUARANTINED.value):
-                ledger.reset_attempts(p.job.key)  # a new run of it; an interrupted one goes on
-            queue.append((0.0, i, p.job))
-    heapq.heapify(queue)
-    if not queue:
-        if progress:
-            progress(prog)
-        return
+    engine = None
     t_start = time.monotonic()
-    engine = _make_engine(cfg, weights, fault_env())
-    report.workers = engine.workers
-    report.engine_start_s = time.monotonic() - t_start
+
+    def start_engine():
+        t = time.monotonic()
+        e = _make_engine(cfg, weights, fault_env())
+        report.workers = e.workers
+        report.engine_start_s = time.monotonic() - t
+        return e
+
     try:
-        while queue or engine.in_flight():
+        if stream.hashing:  # inputs new to the ledger: they will run, so start the workers
+            engine = start_engine()  # (processes up, models loaded) while they are hashed
+        while True:
+            for p in stream.poll(timeout=0 if queue or engine is not None and engine.in_flight()
+                                 else 0.5):
+                plan.append(p)
+                if p.action in (Action.SKIP_DONE, Action.ADOPT):
+                    prog.done += 1
+                    prog.skipped += 1
+                elif p.action is Action.SKIP_FAILED:
+                    prog.failed += 1
+                else:
+                    ledger.upsert_pending(p.job)
+                    if p.previous in (Status.DONE.value, Status.FAILED.value,
+                                      Status.QUARANTINED.value):
+                        ledger.reset_attempts(p.job.key)  # a new run of it; an interrupted one goes on
+                    heapq.heappush(queue, (0.0, len(plan), p.job))
+            prog.total = len(stream.refs) - stream.duplicates - len(stream.unreadable)
+            if not queue and (engine is None or not engine.in_flight()):
+                if not stream.remaining:
+                    break
+                if progress:
+                    progress(prog)
+                continue  # only digests are left to wait for (the poll above waited)
+            if engine is None:  # the first job to run: start the workers (model loads)
+                engine = start_engine()
             now = time.monotonic()
             while queue and queue[0][0] <= now and engine.free_slots() > 0:
                 _, _, job = heapq.heappop(queue)
@@ -243,16 +275,19 @@ def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights:
                 engine.submit(replace(job, attempt=ledger.get(job.key)["attempts"]))
                 report.ran += 1
                 prog.running += 1
-            # every slot busy: the poll returns as soon as one is free, so no need to spin
+            # every slot busy: the poll returns as soon as one is free, so no need to spin;
+            # while inputs are still being hashed, come back soon to plan them
             wait = (0.5 if not queue or engine.free_slots() == 0
                     else max(0.01, min(0.5, queue[0][0] - now)))
+            if stream.remaining:
+                wait = min(wait, 0.1)
             if not engine.in_flight():
-                time.sleep(wait)  # only backed-off retries are left
+                time.sleep(wait)  # only backed-off retries (or digests) are left
             for job, outcome in engine.poll(wait):
                 prog.running -= 1
                 retry_at = _record(job, outcome, cfg, ledger, prog)
                 if retry_at is not None:
-                    heapq.heappush(queue, (retry_at, len(plan) + report.ran, job))
+                    heapq.heappush(queue, (retry_at, len(stream.refs) + report.ran, job))
                 else:
                     prog.finished_this_run += 1
                 if outcome.ok:
@@ -261,7 +296,12 @@ def _dispatch(plan: list[PlannedJob], cfg: BatchConfig, ledger: Ledger, weights:
             if progress:
                 progress(prog)
     finally:
-        engine.close()
+        if engine is not None:
+            engine.close()
+    prog.elapsed_s = time.monotonic() - t_start
+    if progress:
+        progress(prog)
+    return plan
 
 
 def _record(job: Job, o: JobOutcome, cfg: BatchConfig, ledger: Ledger,

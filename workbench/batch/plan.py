@@ -1,7 +1,10 @@
 """Planning a batch: from sources to jobs, each with what to do about it.
 
 Per log: its sha256 (cached in the ledger by uri + stamp, else hashed on a few threads), its
-job key and output name. Then per job, in order:
+job key and output name. `PlanStream` hands the jobs over as their digests become known, in
+the order of the sources, so that the engine starts on the first logs while later ones are
+still being read (hashing a 2 GB log takes ~7 s of a core here, and an S3 object must be
+downloaded for it). Then per job, in order:
 - `--force`: run.
 - a done ledger row whose output is there with the recorded stamp (size + mtime, or ETag),
   and its sidecar: skip.
@@ -15,8 +18,8 @@ job key and output name. Then per job, in order:
 from __future__ import annotations
 
 import enum
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from workbench import __version__
@@ -26,7 +29,7 @@ from workbench.batch.ledger import Ledger
 from workbench.batch.sources import LogRef, sha256_of
 from workbench.batch.store import OutputStore
 
-__all__ = ["Action", "PlannedJob", "digest_inputs", "plan_jobs", "resolve_weights"]
+__all__ = ["Action", "PlannedJob", "PlanStream", "Unreadable", "plan_jobs", "resolve_weights"]
 
 
 class Action(str, enum.Enum):
@@ -59,48 +62,138 @@ def resolve_weights(weights: str | Path | None) -> tuple[str, str]:
     return str(path.resolve()), checkpoint_sha256(path)
 
 
-def digest_inputs(refs: list[LogRef], ledger: Ledger | None, *, threads: int = 4,
-                  cache: bool = True) -> dict[str, str]:
-    """uri -> sha256, from the ledger's cache where the stamp is unchanged."""
-    out: dict[str, str] = {}
-    todo = []
-    for r in refs:
-        hit = ledger.cached_digest(r.uri, r.stamp) if ledger is not None else None
-        if hit:
-            out[r.uri] = hit
+@dataclass(frozen=True)
+class Unreadable:
+    """An input whose bytes could not be read to hash it (gone, no permission, S3 error): it
+    gets no job and no ledger row; the report lists it and the batch is not ok."""
+    input_uri: str
+    error: str
+
+
+@dataclass
+class PlanStream:
+    """The plan of a batch, job by job as the inputs' digests become known.
+
+    Digests cached in the ledger are known at once; the others are hashed on `threads`
+    threads. `poll(timeout)` returns the jobs planned since the last call, always in the order
+    of `refs` (a job is released once every earlier input has its digest), so that the order
+    of dispatch and which of two identical inputs names the output are what a whole plan gives.
+    The ledger is written only by the thread that polls (the driver's).
+    """
+
+    refs: list[LogRef]
+    store: OutputStore
+    ledger: Ledger | None
+    weights: str
+    checkpoint_sha256: str
+    config: AnnotateConfig
+    force: bool = False
+    retry_failed: bool = False
+    write: bool = True
+    threads: int = 4
+    duplicates: int = 0  # inputs with the bytes of an earlier one: no job of their own
+    unreadable: list[Unreadable] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._listing = self.store.listing()
+        self._digests: list[str | None] = []
+        self._next = 0  # the first input not planned yet
+        self._seen: set[str] = set()
+        self._futures: dict[Future, int] = {}
+        self._pool = None
+        for i, r in enumerate(self.refs):
+            hit = self.ledger.cached_digest(r.uri, r.stamp) if self.ledger is not None else None
+            self._digests.append(hit)
+            if hit is None:
+                if self._pool is None:
+                    # hashlib releases the GIL on large blocks: threads overlap reading and hashing
+                    self._pool = ThreadPoolExecutor(max(1, self.threads),
+                                                    thread_name_prefix="batch-digest")
+                self._futures[self._pool.submit(sha256_of, r.uri)] = i
+
+    @property
+    def hashing(self) -> int:
+        """Inputs whose digests are still being computed (new to the ledger)."""
+        return len(self._futures)
+
+    @property
+    def remaining(self) -> int:
+        """Inputs not planned yet (hashing, or waiting for an earlier one)."""
+        return len(self.refs) - self._next
+
+    def poll(self, timeout: float = 0.0) -> list[PlannedJob]:
+        """Jobs planned since the last call; waits up to `timeout` s for a digest when none is
+        ready (0: never waits)."""
+        if self._futures and (self._next >= len(self._digests)
+                              or self._digests[self._next] is None):
+            done, _ = wait(self._futures, timeout=timeout, return_when=FIRST_COMPLETED)
         else:
-            todo.append(r)
-    # hashlib releases the GIL on large blocks: threads overlap reading and hashing
-    with ThreadPoolExecutor(max(1, threads)) as ex:
-        for r, sha in zip(todo, ex.map(lambda r: sha256_of(r.uri), todo)):
-            out[r.uri] = sha
-            if ledger is not None and cache:
-                ledger.cache_digest(r.uri, r.stamp, sha)
-    return out
+            done = [f for f in self._futures if f.done()]
+        for f in done:
+            i = self._futures.pop(f)
+            r = self.refs[i]
+            try:
+                sha = f.result()
+            except OSError as e:  # the job cannot exist without its digest: report, go on
+                self.unreadable.append(Unreadable(r.uri, f"{type(e).__name__}: {e}"))
+                self._digests[i] = ""
+                continue
+            self._digests[i] = sha
+            if self.ledger is not None and self.write:
+                self.ledger.cache_digest(r.uri, r.stamp, sha)
+        out = []
+        while self._next < len(self._digests) and self._digests[self._next] is not None:
+            r, sha = self.refs[self._next], self._digests[self._next]
+            self._next += 1
+            if sha:
+                job = self._plan(r, sha)
+                if job is not None:
+                    out.append(job)
+        if not self._futures and self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        return out
+
+    def close(self) -> None:
+        """Stops hashing inputs not started yet (a batch that ends early)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._futures.clear()
+
+    def __iter__(self):
+        """Every job, waiting for the digests (a dry run, or a caller that needs the whole plan)."""
+        try:
+            while self.remaining:
+                yield from self.poll(timeout=None)
+        finally:
+            self.close()
+
+    def _plan(self, r: LogRef, sha: str) -> PlannedJob | None:
+        key = job_key(sha, self.checkpoint_sha256, self.config, __version__)
+        if key in self._seen:  # the same bytes under another name: one output serves both
+            self.duplicates += 1
+            return None
+        self._seen.add(key)
+        name = output_name(r.uri, key)
+        job = Job(key=key, input_uri=r.uri, input_sha256=sha, input_stamp=r.stamp,
+                  output_name=name, out_uri=self.store.uri_root, weights=self.weights,
+                  checkpoint_sha256=self.checkpoint_sha256, config=self.config,
+                  tool_version=__version__)
+        row = self.ledger.get(key) if self.ledger is not None else None
+        previous = row["status"] if row is not None else ""
+        return PlannedJob(job, _decide(job, row, self.store, self._listing, self.ledger,
+                                       self.force, self.retry_failed, self.write), previous)
 
 
 def plan_jobs(refs: list[LogRef], *, store: OutputStore, ledger: Ledger | None,
               weights: str, checkpoint_sha256: str, config: AnnotateConfig,
               force: bool = False, retry_failed: bool = False, write: bool = True,
               digest_threads: int = 4) -> list[PlannedJob]:
-    digests = digest_inputs(refs, ledger, threads=digest_threads, cache=write)
-    listing = store.listing()
-    planned: list[PlannedJob] = []
-    seen: set[str] = set()
-    for r in refs:
-        key = job_key(digests[r.uri], checkpoint_sha256, config, __version__)
-        if key in seen:  # the same bytes under another name: one output serves both
-            continue
-        seen.add(key)
-        name = output_name(r.uri, key)
-        job = Job(key=key, input_uri=r.uri, input_sha256=digests[r.uri], input_stamp=r.stamp,
-                  output_name=name, out_uri=store.uri_root, weights=weights,
-                  checkpoint_sha256=checkpoint_sha256, config=config, tool_version=__version__)
-        row = ledger.get(key) if ledger is not None else None
-        previous = row["status"] if row is not None else ""
-        planned.append(PlannedJob(job, _decide(job, row, store, listing, ledger, force,
-                                               retry_failed, write), previous))
-    return planned
+    """The whole plan at once (every digest first): `list(PlanStream(...))`."""
+    return list(PlanStream(refs, store=store, ledger=ledger, weights=weights,
+                           checkpoint_sha256=checkpoint_sha256, config=config, force=force,
+                           retry_failed=retry_failed, write=write, threads=digest_threads))
 
 
 def _decide(job: Job, row, store: OutputStore, listing: dict[str, str], ledger: Ledger | None,

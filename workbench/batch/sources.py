@@ -119,8 +119,8 @@ def _expand_local(src: str, exclude: str | None, origin: str) -> list[LogRef]:
     p = os.path.abspath(src)
     if os.path.isdir(p):
         hits = sorted(_glob.glob(os.path.join(p, "**", "*.mcap"), recursive=True))
-        return [LogRef(h, _local_stamp(h)) for h in hits
-                if _visible(h, p) and not _under(h, exclude)]
+        return [LogRef(h, _local_stamp(h)) for h in hits  # a folder named *.mcap is not a log
+                if os.path.isfile(h) and _visible(h, p) and not _under(h, exclude)]
     if os.path.isfile(p):
         if p.endswith(LIST_SUFFIXES):
             return _expand_list(p, exclude)
