@@ -14,7 +14,7 @@ import typer
 from workbench import __version__
 from workbench.errors import WorkbenchError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="markdown",
                   help="AMDNet motion detection over MCAP LiDAR logs.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert datasets into MCAP logs.")
 app.add_typer(import_app, name="import")
@@ -281,7 +281,9 @@ def eval_cmd(
     objects: bool = typer.Option(True, "--objects/--no-objects", help="Also score the moving "
                                  "objects and tracks the checkpoints publish, on logs with /gt/boxes."),
 ):
-    """Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
+    """Score checkpoints and baselines on labelled logs (the paper's Table 1 and more).
+
+    Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
     normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs; and the
     checkpoints' moving objects and tracks (precision, recall, MOTA, ID switches)."""
     from workbench.eval import EvalConfig, MetricsConfig, ObjectMetricsConfig, run_eval
