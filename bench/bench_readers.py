@@ -1,7 +1,7 @@
 """Sweep reading throughput vs plain mcap iteration, side by side, per chunk compression.
 
     .venv/bin/python bench/bench_readers.py [--sweeps 50] [--points 120000] [--repeat 15]
-        [--breakdown]
+        [--breakdown] [--numpy-decode]
 
 For each of none / lz4 / zstd, writes a log of `--sweeps` PointCloud2 sweeps (32-byte points:
 x, y, z, intensity float32, t uint32 ns, ring uint16) with /tf at 20 Hz and a /tf_static mount,
@@ -146,7 +146,15 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--breakdown", action="store_true",
                     help="also print CPU ms/sweep of each stage (see `breakdown`)")
+    ap.add_argument("--numpy-decode", action="store_true",
+                    help="decode with the numpy path (what a machine without the C kernel runs)")
     args = ap.parse_args()
+    import readers.cloud as cloud
+
+    cloud.use_compiled = not args.numpy_decode
+    decode = "C kernel (readers._cdecode)" if cloud._cdecode is not None and cloud.use_compiled \
+        else "numpy (the C kernel is " + ("off)" if cloud._cdecode is not None else "not built)")
+    print(f"cloud decode: {decode}")
     print(f"{args.sweeps} sweeps x {args.points} points (32 B/point), median of {args.repeat}; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs{_cpu_pressure()}")
     print(f"{'compression':>11} {'MB':>7} {'mcap sweeps/s':>14} {'readers sweeps/s':>17} "

@@ -110,24 +110,77 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
                            ) -> tuple[np.ndarray, tuple[str, ...], int]:
     """Structured view (any shape, e.g. (H, W)) -> ((N, C) float32, fields, dropped).
 
-    Column by column straight from the (strided, possibly byte-swapped) view into the output, in
-    cache-sized blocks of points, so the payload is read from memory once and never copied
-    whole. The result is a transposed view of a
-    (C, N) array: each column is contiguous (Fortran order); use `np.ascontiguousarray` where
-    row-major matters.
+    Straight from the (strided, possibly byte-swapped) view into the output, so the payload is
+    read from memory once and never copied whole: by the C kernel `readers._cdecode` where it
+    was built (one pass, the GIL released: with numpy, the decode's many short calls and the
+    read-ahead thread take turns at the GIL), else column by column with numpy, in cache-sized
+    blocks of points (`_columns`, the reference the kernel is tested against, bit for bit).
+    The result is a transposed view of a (C, N) array: each column is contiguous (Fortran
+    order); use `np.ascontiguousarray` where row-major matters.
     """
     columns, out_names, time = _layout(view.dtype, what)
     times = {}
     if time is not None:
         times[time] = _time_scale(view[time], stamp_ns)
-    cols = _columns(view, columns, times, len(out_names), stamp_ns)
-    dropped, valid = _invalid_returns(cols)
+    compiled = _compiled(view, columns, times, len(out_names), stamp_ns) \
+        if _cdecode is not None and use_compiled else None
+    if compiled is not None:
+        cols, dropped, valid = compiled
+    else:
+        cols = _columns(view, columns, times, len(out_names), stamp_ns)
+        dropped, valid = _invalid_returns(cols)
     out = cols.T  # (N, C)
     if dropped:
         # compress, not cols[:, valid]: boolean indexing along the second axis is ~3.5x slower
         # (a 120k-point organised cloud with 20 % no-returns: ~5 -> ~1.4 ms).
         out = np.compress(valid, cols, axis=1).T
     return out, out_names, dropped
+
+
+def _compiled(view: np.ndarray, columns: list[tuple[str, int]], times: dict, n_out: int,
+              stamp_ns: int) -> tuple[np.ndarray, int, np.ndarray | None] | None:
+    """`_columns` + `_invalid_returns` in one pass of `readers._cdecode` (same results bit for
+    bit); None where it does not apply (a view of more than 2 padded dimensions)."""
+    if n_out > _MAX_KERNEL_COLUMNS or (not view.flags.c_contiguous and view.ndim != 2):
+        return None
+    if view.flags.c_contiguous:
+        view = view.reshape(-1)
+    n_points = view.size
+    spec = _SPECS.get((view.dtype, tuple(times.items())))
+    if spec is None:
+        spec = _spec(view.dtype, columns, times)
+        if len(_SPECS) >= 64:
+            _SPECS.clear()
+        _SPECS[(view.dtype, tuple(times.items()))] = spec
+    if (spec[1:12:4] < 0).any():  # x, y, z of a type the kernel does not know
+        return None
+    cols = np.empty((n_out, n_points), np.float32)
+    keep = np.empty(n_points, np.uint8)
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    dropped = _cdecode.decode(view, cols, keep, spec, sec, nsec, stamp_ns)
+    fill = spec[1::4] < 0  # columns of no type the kernel knows: numpy's copy, as in `_columns`
+    if fill.any():
+        c = 0
+        for n, width in columns:
+            if fill[c]:
+                src = view[n] if width == 1 else np.moveaxis(view[n], -1, 0)
+                cols[c:c + width] = src.reshape(width, -1) if width > 1 else src.reshape(-1)
+            c += width
+    return cols, dropped, (keep.view(bool) if dropped else None)
+
+
+def _spec(dtype: np.dtype, columns: list[tuple[str, int]], times: dict) -> np.ndarray:
+    """The kernel's column spec: (byte offset, type, time kind, byte swap) per output column."""
+    rows = []
+    for n, width in columns:
+        field, offset = dtype.fields[n][:2]
+        base = field.base
+        code = _KERNEL_TYPES.get((base.kind, base.itemsize), -1)
+        kind = _KERNEL_KINDS[times[n][0]] if n in times and width == 1 else 0
+        swap = int(not base.isnative) if base.itemsize > 1 else 0
+        for k in range(width):
+            rows.append((offset + k * base.itemsize, code, kind, swap))
+    return np.array(rows, np.int32).reshape(-1)
 
 
 def _layout(dtype: np.dtype, what: str
@@ -253,5 +306,15 @@ def _invalid_returns(cols: np.ndarray) -> tuple[int, np.ndarray | None]:
 
 
 _BLOCK_BYTES = 512 << 10  # of payload per block of column copies: well inside L2
+try:  # the optional C extension (setup.py); the numpy path above is the fallback and reference
+    from readers import _cdecode
+except ImportError:  # pragma: no cover - built wherever a C compiler was found at install
+    _cdecode = None
+use_compiled = True  # False: always the numpy path (tests compare the two)
+_KERNEL_TYPES = {("i", 1): 0, ("u", 1): 1, ("i", 2): 2, ("u", 2): 3, ("i", 4): 4, ("u", 4): 5,
+                 ("f", 4): 6, ("f", 8): 7}  # as in readers/_cdecode.c
+_KERNEL_KINDS = {"": 0, "rel_ns": 0, "rel_s": 1, "abs_ns": 2, "abs_s": 3}
+_SPECS: dict = {}  # (dtype, time kinds) -> `_spec` result
+_MAX_KERNEL_COLUMNS = 256  # as in readers/_cdecode.c
 _LAYOUTS: dict = {}  # (dtype, what) -> `_layout` result
 _SAFE = np.float32(1e38)  # |x| + |y| + |z| of values inside +-_SAFE stays below float32 max

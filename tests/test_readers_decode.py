@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap_ros2._dynamic import serialize_dynamic
@@ -72,3 +73,117 @@ def test_a_cloud_longer_than_one_block_matches_field_by_field_casts():
         assert c.dropped == int((~keep).sum())
         for k, name in enumerate(("x", "y", "z", "intensity", "t", "ring")):
             np.testing.assert_array_equal(c.points[:, k], a[name][keep].astype(np.float32))
+
+
+# -- the compiled kernel (readers/_cdecode.c) against the numpy path ----------------------------
+_TYPES = ["i1", "u1", "i2", "u2", "i4", "u4", "f4", "f8"]
+_TIME_VALUES = {  # per-point time magnitudes that pick each of `_time_scale`'s units
+    "rel_s": lambda rng, n: rng.uniform(0, 0.1, n),
+    "abs_s": lambda rng, n: 1.7e9 + rng.uniform(0, 0.1, n),
+    "abs_ns": lambda rng, n: 1.7e18 + rng.uniform(0, 1e8, n),
+}
+
+
+def _both_paths(view: np.ndarray, stamp_ns: int):
+    """points_from_structured by numpy and by the kernel; asserts they agree bit for bit."""
+    import readers.cloud as rc
+
+    try:
+        rc.use_compiled = False
+        ref = rc.points_from_structured(view, stamp_ns)
+        rc.use_compiled = True
+        got = rc.points_from_structured(view, stamp_ns)
+    finally:
+        rc.use_compiled = True
+    assert got[1] == ref[1] and got[2] == ref[2]
+    assert got[0].shape == ref[0].shape and got[0].dtype == np.float32
+    # bit for bit, NaN payloads and -0.0 included
+    np.testing.assert_array_equal(got[0].view(np.uint32), ref[0].view(np.uint32))
+    return got
+
+
+def test_the_c_kernel_is_built_where_a_compiler_is():
+    """setup.py builds `readers._cdecode` as optional: a machine with a C compiler must have it
+    (else the readers silently fall back to the slower numpy path)."""
+    import shutil
+    import sysconfig
+
+    import readers.cloud as rc
+
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None and shutil.which("cc") is None:
+        pytest.skip(f"no C compiler ({cc}) here: the numpy path is the one in use")
+    assert rc._cdecode is not None, "readers._cdecode was not built: see `pip install -e .`'s log"
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.data())
+def test_the_c_kernel_decodes_any_layout_as_numpy_does(data):
+    """Random layouts: field order, types INT8..FLOAT64 (xyz float32 or float64), byte order,
+    padding, count > 1, each per-point time unit, organised clouds with padded rows, NaN, inf,
+    zero and -0 returns: the kernel gives numpy's points, fields and dropped count exactly."""
+    import readers.cloud as rc
+
+    if rc._cdecode is None:
+        pytest.skip("readers._cdecode is not built here")
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    order = data.draw(st.sampled_from("<>"))
+    xyz_type = data.draw(st.sampled_from(["f4", "f8"]))
+    extra = data.draw(st.lists(st.tuples(st.sampled_from(_TYPES), st.integers(1, 3)),
+                               max_size=4))
+    time = data.draw(st.sampled_from([None, "u4", "rel_s", "abs_s", "abs_ns"]))
+    time_type = data.draw(st.sampled_from(["f4", "f8"]))
+    fields = [(n, xyz_type, 1) for n in ("x", "y", "z")]
+    fields += [(f"e{k}", t, c) for k, (t, c) in enumerate(extra)]
+    if time == "u4":
+        fields.append(("t", "u4", 1))
+    elif time is not None:
+        fields.append(("t", time_type, 1))
+    fields = data.draw(st.permutations(fields))
+    offset, spec = 0, []
+    for name, t, count in fields:
+        offset += data.draw(st.integers(0, 3))  # padding, unaligned fields too
+        spec.append((name, order + t if count == 1 else (order + t, (count,)), offset))
+        offset += np.dtype(t).itemsize * count
+    itemsize = offset + data.draw(st.integers(0, 8))
+    dtype = cloud_dtype(spec, itemsize)
+    height, width = data.draw(st.sampled_from([(1, 0), (1, 1), (1, 37), (1, 1500), (3, 11),
+                                               (16, 64)]))
+    pad = data.draw(st.integers(0, 5))
+    cloud = np.zeros((height, width + pad), dtype)
+    n = cloud.size
+    for name, t, count in fields:
+        shape = (height, width + pad) + ((count,) if count > 1 else ())
+        if name == "t" and time in _TIME_VALUES:
+            vals = _TIME_VALUES[time](rng, n).reshape(shape)
+        elif np.dtype(t).kind == "f":
+            vals = rng.normal(0, 50, shape)
+        else:
+            info = np.iinfo(np.dtype(t))
+            vals = rng.integers(info.min, info.max, shape, endpoint=True)
+        cloud[name] = vals
+    special = np.array(_SPECIAL)
+    for name in ("x", "y", "z"):  # some invalid and edge-case returns
+        hits = rng.random((height, width + pad)) < 0.1
+        cloud[name][hits] = rng.choice(special, int(hits.sum()))
+    zero = rng.random((height, width + pad)) < 0.05
+    for name in ("x", "y", "z"):
+        cloud[name][zero] = 0.0
+    stamp = 1_700_000_000_000_000_000 + data.draw(st.integers(0, 10**9 - 1))
+    view = cloud[:, :width]  # padded rows when pad > 0 (not contiguous)
+    _both_paths(view, stamp)
+    _both_paths(np.ascontiguousarray(view).reshape(-1), stamp)
+
+
+def test_the_c_kernel_leaves_hostile_column_counts_to_numpy():
+    """A field with a huge count (more columns than the kernel takes) still decodes."""
+    import readers.cloud as rc
+
+    dt = cloud_dtype([("x", "<f4", 0), ("y", "<f4", 4), ("z", "<f4", 8),
+                      ("v", ("<u1", (300,)), 12)], 312)
+    a = np.zeros(4, dt)
+    a["x"] = 1.0
+    a["v"] = 7
+    points, fields, dropped = _both_paths(a, 1)
+    assert len(fields) == 303 and dropped == 0
+    assert rc._MAX_KERNEL_COLUMNS < 303
