@@ -13,7 +13,9 @@
  *   valid  writable buffer of N bytes: 1 where the point is kept, 0 where it is dropped
  *   spec   int32 buffer of 4 values per output column: byte offset in the point, type, time
  *          kind, byte swap; type -1 leaves the column to the caller. Columns 0-2 are x, y, z.
- *   sec, nsec, stamp_ns   the cloud's stamp (for absolute per-point times)
+ *   sec, nsec, stamp_ns   the cloud's stamp (for absolute per-point times), as floats: the
+ *          numpy path computes with float(sec) etc., and a hostile stamp beyond int64 ns must
+ *          not fail here
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -51,6 +53,8 @@ typedef struct {
     double sec_d, nsec_d, stamp_d;
 } stamp;
 
+#define MAX_COLUMNS 256  /* readers.cloud._MAX_KERNEL_COLUMNS */
+#define ABI 1  /* readers.cloud._KERNEL_ABI: the argument and spec format of decode() */
 #define BLOCK 512  /* points: 16 KB of 32-byte points, well inside L1 */
 
 /* One column of `m` points into `dst`, one loop per type (and time kind). */
@@ -155,8 +159,8 @@ static Py_ssize_t xyz_block(const uint8_t *src, Py_ssize_t stride, Py_ssize_t m,
 static PyObject *decode(PyObject *self, PyObject *args) {
     PyObject *view_obj;
     Py_buffer out, valid, spec;
-    long long sec, nsec, stamp_ns;
-    if (!PyArg_ParseTuple(args, "Ow*w*y*LLL", &view_obj, &out, &valid, &spec, &sec, &nsec,
+    double sec, nsec, stamp_ns;  /* as Python floats, what the numpy path computes with */
+    if (!PyArg_ParseTuple(args, "Ow*w*y*ddd", &view_obj, &out, &valid, &spec, &sec, &nsec,
                           &stamp_ns))
         return NULL;
     Py_buffer view;
@@ -182,14 +186,14 @@ static PyObject *decode(PyObject *self, PyObject *args) {
     }
     Py_ssize_t n = rows * per_row;
     Py_ssize_t n_cols = spec.len / (Py_ssize_t)sizeof(column);
-    if (spec.len % (Py_ssize_t)sizeof(column) || n_cols < 3 ||
-        out.len < n_cols * n * (Py_ssize_t)sizeof(float) || valid.len < n) {
-        PyErr_SetString(PyExc_ValueError, "output, mask or column spec of the wrong size");
+    column cols[MAX_COLUMNS];
+    if (n_cols > MAX_COLUMNS) {
+        PyErr_SetString(PyExc_ValueError, "more columns than the kernel takes");
         goto done;
     }
-    column cols[256];
-    if (n_cols > 256) {
-        PyErr_SetString(PyExc_ValueError, "more than 256 columns");
+    if (spec.len % (Py_ssize_t)sizeof(column) || n_cols < 3 || n < 0 ||
+        out.len / (Py_ssize_t)sizeof(float) / n_cols < n || valid.len < n) {
+        PyErr_SetString(PyExc_ValueError, "output, mask or column spec of the wrong size");
         goto done;
     }
     memcpy(cols, spec.buf, n_cols * sizeof(column));
@@ -197,14 +201,14 @@ static PyObject *decode(PyObject *self, PyObject *args) {
     for (Py_ssize_t c = 0; c < n_cols; c++) {
         if (cols[c].type < -1 || cols[c].type > T_F64 || cols[c].kind < K_PLAIN ||
             cols[c].kind > K_ABS_S || (c < 3 && cols[c].type < 0) ||
-            (cols[c].type >= 0 && (cols[c].offset < 0 ||
-                                   cols[c].offset + sizes[cols[c].type] > view.itemsize))) {
+            (cols[c].type >= 0 &&
+             (cols[c].offset < 0 ||
+              (Py_ssize_t)cols[c].offset + sizes[cols[c].type] > view.itemsize))) {
             PyErr_SetString(PyExc_ValueError, "a column outside the point, or of no known type");
             goto done;
         }
     }
-    stamp s = {(float)1e9, (float)(double)sec, (float)(double)nsec, (float)(double)stamp_ns,
-               (double)sec, (double)nsec, (double)stamp_ns};
+    stamp s = {(float)1e9, (float)sec, (float)nsec, (float)stamp_ns, sec, nsec, stamp_ns};
     float *o = (float *)out.buf;
     uint8_t *keep = (uint8_t *)valid.buf;
     const uint8_t *base = (const uint8_t *)view.buf;
@@ -255,4 +259,11 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cdecode",
                                     "One-pass point cloud decode (see readers/_cdecode.c).", -1,
                                     methods};
 
-PyMODINIT_FUNC PyInit__cdecode(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__cdecode(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (m != NULL && PyModule_AddIntConstant(m, "ABI", ABI) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

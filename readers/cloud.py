@@ -140,7 +140,8 @@ def points_from_structured(view: np.ndarray, stamp_ns: int, *, what: str = "clou
 def _compiled(view: np.ndarray, columns: list[tuple[str, int]], times: dict, n_out: int,
               stamp_ns: int) -> tuple[np.ndarray, int, np.ndarray | None] | None:
     """`_columns` + `_invalid_returns` in one pass of `readers._cdecode` (same results bit for
-    bit); None where it does not apply (a view of more than 2 padded dimensions)."""
+    bit); None where it does not apply (a view of more than 2 padded dimensions, a field of a
+    type other than INT8..FLOAT64, more columns than the kernel takes)."""
     if n_out > _MAX_KERNEL_COLUMNS or (not view.flags.c_contiguous and view.ndim != 2):
         return None
     if view.flags.c_contiguous:
@@ -152,20 +153,12 @@ def _compiled(view: np.ndarray, columns: list[tuple[str, int]], times: dict, n_o
         if len(_SPECS) >= 64:
             _SPECS.clear()
         _SPECS[(view.dtype, tuple(times.items()))] = spec
-    if (spec[1:12:4] < 0).any():  # x, y, z of a type the kernel does not know
+    if (spec[1::4] < 0).any():  # a field of a type the kernel does not know: numpy's path
         return None
     cols = np.empty((n_out, n_points), np.float32)
     keep = np.empty(n_points, np.uint8)
     sec, nsec = divmod(stamp_ns, 1_000_000_000)
-    dropped = _cdecode.decode(view, cols, keep, spec, sec, nsec, stamp_ns)
-    fill = spec[1::4] < 0  # columns of no type the kernel knows: numpy's copy, as in `_columns`
-    if fill.any():
-        c = 0
-        for n, width in columns:
-            if fill[c]:
-                src = view[n] if width == 1 else np.moveaxis(view[n], -1, 0)
-                cols[c:c + width] = src.reshape(width, -1) if width > 1 else src.reshape(-1)
-            c += width
+    dropped = _cdecode.decode(view, cols, keep, spec, float(sec), float(nsec), float(stamp_ns))
     return cols, dropped, (keep.view(bool) if dropped else None)
 
 
@@ -306,9 +299,17 @@ def _invalid_returns(cols: np.ndarray) -> tuple[int, np.ndarray | None]:
 
 
 _BLOCK_BYTES = 512 << 10  # of payload per block of column copies: well inside L2
+_KERNEL_ABI = 1  # readers/_cdecode.c's ABI: a build from an older source is not used
 try:  # the optional C extension (setup.py); the numpy path above is the fallback and reference
     from readers import _cdecode
 except ImportError:  # pragma: no cover - built wherever a C compiler was found at install
+    _cdecode = None
+if _cdecode is not None and getattr(_cdecode, "ABI", None) != _KERNEL_ABI:
+    import warnings
+
+    warnings.warn(f"{_cdecode.__file__} was built from another version of readers/_cdecode.c: "
+                  f"not used (numpy decodes instead); rebuild it with `pip install -e .` or "
+                  f"`make setup`", RuntimeWarning, stacklevel=1)
     _cdecode = None
 use_compiled = True  # False: always the numpy path (tests compare the two)
 _KERNEL_TYPES = {("i", 1): 0, ("u", 1): 1, ("i", 2): 2, ("u", 2): 3, ("i", 4): 4, ("u", 4): 5,

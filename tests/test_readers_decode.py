@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -113,6 +115,9 @@ def test_the_c_kernel_is_built_where_a_compiler_is():
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(cc) is None and shutil.which("cc") is None:
         pytest.skip(f"no C compiler ({cc}) here: the numpy path is the one in use")
+    header = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not header.is_file():
+        pytest.skip(f"no Python headers ({header}) here: the numpy path is the one in use")
     assert rc._cdecode is not None, "readers._cdecode was not built: see `pip install -e .`'s log"
 
 
@@ -187,3 +192,17 @@ def test_the_c_kernel_leaves_hostile_column_counts_to_numpy():
     points, fields, dropped = _both_paths(a, 1)
     assert len(fields) == 303 and dropped == 0
     assert rc._MAX_KERNEL_COLUMNS < 303
+
+
+def test_the_c_kernel_falls_back_where_it_would_differ():
+    """A time field of a type outside INT8..FLOAT64 (float16 here, which only a caller of
+    `points_from_structured` can pass) goes to numpy, units and all; a stamp beyond int64 ns (a
+    hostile foxglove Timestamp) decodes as numpy decodes it."""
+    dt = cloud_dtype([("x", "<f4", 0), ("y", "<f4", 4), ("z", "<f4", 8), ("t", "<f2", 12)], 16)
+    a = np.zeros(5, dt)
+    a["x"], a["t"] = 1.0, np.linspace(0, 0.05, 5)
+    points, fields, _ = _both_paths(a, 1_700_000_000_000_000_000)
+    assert fields[3] == "time_offset_ns" and points[4, 3] > 1e7  # seconds became ns
+    b = np.zeros(3, cloud_dtype([("x", "<f4", 0), ("y", "<f4", 4), ("z", "<f4", 8)], 12))
+    b["x"] = 2.0
+    _both_paths(b, 10**19)
