@@ -3,6 +3,7 @@ rebuild, S3. The Ray engine is in test_batch_ray.py."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -410,9 +411,9 @@ def test_s3_inputs_and_outputs(tmp_path, ckpt, s3_server):
 
 
 def test_s3_input_reads(tmp_path, ckpt, s3_server):
-    """Counted in the server's request log: a first run GETs each input twice (the planner's
-    digest, the worker's download), a forced re-run once (digest cached by ETag), a re-run of
-    done work never."""
+    """Counted in the server's request log: a first run GETs each input once (the planner's
+    download, hashed and kept in the spool for the worker), a forced re-run once (digest cached
+    by ETag: the worker downloads), a re-run of done work never."""
     fs = s3_server
     for p in make_logs(tmp_path / "logs", 2):
         fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
@@ -425,4 +426,77 @@ def test_s3_input_reads(tmp_path, ckpt, s3_server):
         report = quiet(run_batch, ["s3://fleet/raw"], c)
         assert report.counts == {"done": 2}
         gets.append([fs.requests.gets(path) for path in inputs])
-    assert gets == [[2, 2], [1, 1], [0, 0]]
+    assert gets == [[1, 1], [1, 1], [0, 0]]
+    assert not (tmp_path / "state" / "spool").exists()
+
+
+def test_s3_spool_serves_more_inputs_than_slots(tmp_path, ckpt, s3_server):
+    """Five S3 inputs, one worker (two spool slots), one of them the same bytes as another:
+    every input is read once, the duplicate's download is let go, all are done and the spool
+    is empty at the end."""
+    fs = s3_server
+    logs = make_logs(tmp_path / "logs", 4)
+    for p in logs:
+        fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
+    fs.put_file(str(logs[1]), "s3://fleet/raw/zz_copy_of_drive1.mcap")
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt,
+                      state_dir=str(tmp_path / "state"))
+    fs.requests.lines.clear()
+    report = quiet(run_batch, ["s3://fleet/raw"], cfg)
+    assert report.counts == {"done": 4} and report.duplicates == 1
+    names = [p.name for p in logs] + ["zz_copy_of_drive1.mcap"]
+    assert [fs.requests.gets(f"/fleet/raw/{n}") for n in names] == [1] * 5
+    assert not (tmp_path / "state" / "spool").exists()
+
+
+def test_the_spool_grants_slots_in_source_order(tmp_path, s3_server):
+    """One slot: a later ticket waits while an earlier one holds it, and an earlier ticket
+    goes first even when the later one asked first (else the plan, which releases jobs in
+    source order, could wait for ever); a failed download frees its slot; closing wakes a
+    waiting download with SpoolClosed."""
+    import threading
+
+    from workbench.batch.spool import Spool, SpoolClosed
+
+    fs = s3_server
+    for k in range(3):
+        fs.pipe(f"s3://fleet/in/{k}.mcap", bytes([k]) * 1000)
+    spool = Spool(tmp_path / "spool", slots=1)
+    tickets = [spool.ticket() for _ in range(4)]
+    results: dict[int, object] = {}
+
+    def fetch(k, uri):
+        try:
+            results[k] = spool.fetch(uri, tickets[k])
+        except BaseException as e:  # noqa: BLE001 - handed to the test
+            results[k] = e
+
+    later = threading.Thread(target=fetch, args=(1, "s3://fleet/in/1.mcap"))
+    later.start()  # asks first, but its turn comes after ticket 0
+    sha0, path0 = spool.fetch("s3://fleet/in/0.mcap", tickets[0])
+    assert sha0 == hashlib.sha256(b"\0" * 1000).hexdigest()
+    assert Path(path0).read_bytes() == b"\0" * 1000
+    later.join(0.5)
+    assert later.is_alive() and 1 not in results  # the one slot is held by ticket 0
+    spool.release(path0)
+    later.join(10)
+    sha1, path1 = results[1]
+    assert not Path(path0).exists() and Path(path1).read_bytes() == b"\1" * 1000
+    assert spool.peak == 1
+    missing = threading.Thread(target=fetch, args=(2, "s3://fleet/in/missing.mcap"))
+    missing.start()
+    spool.release(path1)
+    missing.join(10)
+    assert isinstance(results[2], OSError)  # and its slot is free again:
+    waiting = threading.Thread(target=fetch, args=(3, "s3://fleet/in/2.mcap"))
+    waiting.start()
+    waiting.join(10)
+    sha3, path3 = results[3]
+    blocked = threading.Thread(target=fetch, args=(0, "s3://fleet/in/0.mcap"))
+    tickets[0] = spool.ticket()
+    blocked.start()  # no slot left: it waits until the spool closes
+    blocked.join(0.3)
+    assert blocked.is_alive()
+    spool.close()
+    blocked.join(10)
+    assert isinstance(results[0], SpoolClosed) and not (tmp_path / "spool").exists()

@@ -36,6 +36,7 @@ from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status
 from workbench.batch.ledger import Ledger, LEDGER_NAME
 from workbench.batch.plan import Action, PlannedJob, PlanStream, resolve_weights
 from workbench.batch.sources import is_s3, resolve_sources
+from workbench.batch.spool import Spool
 from workbench.batch.store import default_state_dir, open_store
 from workbench.batch.worker import fault_env
 from workbench.errors import ConfigError
@@ -178,7 +179,8 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
         stream = PlanStream(refs, store=store, ledger=ledger, weights=weights,
                             checkpoint_sha256=ckpt_sha, config=config.annotate,
                             force=config.force, retry_failed=config.retry_failed,
-                            write=not config.dry_run, threads=config.digest_threads)
+                            write=not config.dry_run, threads=config.digest_threads,
+                            spool=_spool(config, state, refs))
         report = BatchReport(out=store.uri_root, engine=config.engine.value,
                              workers=config.workers or 0, dry_run=config.dry_run,
                              started_at=t0, total=len(refs))
@@ -210,6 +212,16 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
     finally:
         if ledger is not None:
             ledger.close()
+
+
+def _spool(cfg: BatchConfig, state: Path, refs) -> Spool | None:
+    """The local engine's workers share this disk: S3 inputs hashed by the planner are kept
+    for them (read once on a first run). Ray's may be on other hosts: they download."""
+    if cfg.dry_run or cfg.engine is not EngineKind.LOCAL or not any(is_s3(r.uri) for r in refs):
+        return None
+    from workbench.batch.local import cpu_count
+
+    return Spool(state / "spool", slots=(cfg.workers or cpu_count()) + 1)
 
 
 def _job_rows(ledger: Ledger, keys: list[str]) -> list[dict]:
@@ -290,6 +302,8 @@ def _dispatch(stream: PlanStream, cfg: BatchConfig, ledger: Ledger, weights: str
                     heapq.heappush(queue, (retry_at, len(stream.refs) + report.ran, job))
                 else:
                     prog.finished_this_run += 1
+                    if stream.spool is not None:  # over: its download's slot is free
+                        stream.spool.release(job.input_spool)
                 if outcome.ok:
                     report.sweeps += outcome.sweeps
             prog.elapsed_s = time.monotonic() - t_start

@@ -91,6 +91,9 @@ class Job:
     config: AnnotateConfig
     tool_version: str
     attempt: int = 1
+    # The planner's download of an S3 input, for a worker on the driver's host (spool.py): the
+    # bytes that were hashed. "" where the worker reads the input itself.
+    input_spool: str = ""
 
 
 @dataclass

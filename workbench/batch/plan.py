@@ -1,7 +1,8 @@
 """Planning a batch: from sources to jobs, each with what to do about it.
 
-Per log: its sha256 (cached in the ledger by uri + stamp, else hashed on a few threads), its
-job key and output name. `PlanStream` hands the jobs over as their digests become known, in
+Per log: its sha256 (cached in the ledger by uri + stamp, else hashed on a few threads; an S3
+input hashed for a local engine is kept in the `Spool` for its worker), its job key and output
+name. `PlanStream` hands the jobs over as their digests become known, in
 the order of the sources, so that the engine starts on the first logs while later ones are
 still being read (hashing a 2 GB log takes ~7 s of a core here, and an S3 object must be
 downloaded for it). Then per job, in order:
@@ -26,7 +27,8 @@ from workbench import __version__
 from workbench.annotate import AnnotateConfig
 from workbench.batch.jobs import Job, Status, job_key, output_name, sidecar_name
 from workbench.batch.ledger import Ledger
-from workbench.batch.sources import LogRef, sha256_of
+from workbench.batch.sources import LogRef, is_s3, sha256_of
+from workbench.batch.spool import Spool
 from workbench.batch.store import OutputStore
 
 __all__ = ["Action", "PlannedJob", "PlanStream", "Unreadable", "plan_jobs", "resolve_weights"]
@@ -91,12 +93,14 @@ class PlanStream:
     retry_failed: bool = False
     write: bool = True
     threads: int = 4
+    spool: Spool | None = None  # keeps the S3 inputs hashed here for the workers (spool.py)
     duplicates: int = 0  # inputs with the bytes of an earlier one: no job of their own
     unreadable: list[Unreadable] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._listing = self.store.listing()
         self._digests: list[str | None] = []
+        self._spooled: dict[int, str] = {}  # input index -> its download in the spool
         self._next = 0  # the first input not planned yet
         self._seen: set[str] = set()
         self._futures: dict[Future, int] = {}
@@ -109,7 +113,11 @@ class PlanStream:
                     # hashlib releases the GIL on large blocks: threads overlap reading and hashing
                     self._pool = ThreadPoolExecutor(max(1, self.threads),
                                                     thread_name_prefix="batch-digest")
-                self._futures[self._pool.submit(sha256_of, r.uri)] = i
+                if self.spool is not None and is_s3(r.uri):
+                    fut = self._pool.submit(self.spool.fetch, r.uri, self.spool.ticket())
+                else:
+                    fut = self._pool.submit(sha256_of, r.uri)
+                self._futures[fut] = i
 
     @property
     def hashing(self) -> int:
@@ -138,24 +146,32 @@ class PlanStream:
                 self.unreadable.append(Unreadable(r.uri, f"{type(e).__name__}: {e}"))
                 self._digests[i] = ""
                 continue
+            if isinstance(sha, tuple):  # (sha256, spooled download)
+                sha, self._spooled[i] = sha
             self._digests[i] = sha
             if self.ledger is not None and self.write:
                 self.ledger.cache_digest(r.uri, r.stamp, sha)
         out = []
         while self._next < len(self._digests) and self._digests[self._next] is not None:
             r, sha = self.refs[self._next], self._digests[self._next]
+            spooled = self._spooled.pop(self._next, "")
             self._next += 1
             if sha:
-                job = self._plan(r, sha)
+                job = self._plan(r, sha, spooled)
                 if job is not None:
                     out.append(job)
+                if spooled and (job is None or job.action not in (Action.RUN, Action.RETRY)):
+                    self.spool.release(spooled)  # no run needs it
         if not self._futures and self._pool is not None:
             self._pool.shutdown()
             self._pool = None
         return out
 
     def close(self) -> None:
-        """Stops hashing inputs not started yet (a batch that ends early)."""
+        """Stops hashing inputs not started yet (a batch that ends early) and empties the
+        spool."""
+        if self.spool is not None:  # first: it wakes the downloads waiting for a slot
+            self.spool.close()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
@@ -169,7 +185,7 @@ class PlanStream:
         finally:
             self.close()
 
-    def _plan(self, r: LogRef, sha: str) -> PlannedJob | None:
+    def _plan(self, r: LogRef, sha: str, spooled: str = "") -> PlannedJob | None:
         key = job_key(sha, self.checkpoint_sha256, self.config, __version__)
         if key in self._seen:  # the same bytes under another name: one output serves both
             self.duplicates += 1
@@ -179,7 +195,7 @@ class PlanStream:
         job = Job(key=key, input_uri=r.uri, input_sha256=sha, input_stamp=r.stamp,
                   output_name=name, out_uri=self.store.uri_root, weights=self.weights,
                   checkpoint_sha256=self.checkpoint_sha256, config=self.config,
-                  tool_version=__version__)
+                  tool_version=__version__, input_spool=spooled)
         row = self.ledger.get(key) if self.ledger is not None else None
         previous = row["status"] if row is not None else ""
         return PlannedJob(job, _decide(job, row, self.store, self._listing, self.ledger,

@@ -3,7 +3,8 @@
 A URI is an absolute local path or `s3://bucket/key`. S3 goes through fsspec + s3fs (the
 `fleet` extra), imported only when an s3:// URI shows up; the endpoint and credentials come
 from the usual AWS settings (`AWS_ENDPOINT_URL`, `AWS_ACCESS_KEY_ID`, ...). Workers read an
-S3 log from a local temporary copy, so the readers get a seekable file.
+S3 log from a local copy, so the readers get a seekable file: the planner's own download where
+the workers share its disk (`workbench.batch.spool`), else a temporary one of their own.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Iterator, Sequence
 from workbench.errors import MissingDependencyError, SourceNotFoundError
 
 __all__ = ["LogRef", "resolve_sources", "is_s3", "s3_filesystem", "stamp_of", "sha256_of",
-           "local_copy", "LIST_SUFFIXES"]
+           "local_copy", "download", "LIST_SUFFIXES"]
 
 LIST_SUFFIXES = (".txt", ".list", ".lst", ".uris")  # a file with these names lists URIs
 _BLOCK = 8 << 20
@@ -83,17 +84,24 @@ def local_copy(uri: str, tmp_dir: str | Path) -> Iterator[tuple[Path, str | None
     if not is_s3(uri):
         yield Path(uri), None
         return
-    fs = s3_filesystem()
     fd, name = tempfile.mkstemp(prefix=".in.", suffix=".mcap", dir=tmp_dir)
     try:
-        h = hashlib.sha256()
-        with os.fdopen(fd, "wb") as out, fs.open(uri, "rb") as f:
-            for block in iter(lambda: f.read(_BLOCK), b""):
-                h.update(block)
-                out.write(block)
-        yield Path(name), h.hexdigest()
+        with os.fdopen(fd, "wb") as out:
+            sha = download(uri, out)
+        yield Path(name), sha
     finally:
         Path(name).unlink(missing_ok=True)
+
+
+def download(uri: str, out) -> str:
+    """Copies the S3 object `uri` into the open binary file `out`; returns its sha256 (one GET,
+    hashed as it streams)."""
+    h = hashlib.sha256()
+    with s3_filesystem().open(uri, "rb") as f:
+        for block in iter(lambda: f.read(_BLOCK), b""):
+            h.update(block)
+            out.write(block)
+    return h.hexdigest()
 
 
 def _under(path: str, folder: str | None) -> bool:

@@ -2,7 +2,8 @@
 
 A worker (a local process or a Ray actor) calls `init_worker` once: it sets torch's thread
 count and loads the model, which then serves every log the worker gets. `run_job` fetches the
-input (S3: a local copy, checked against the planned digest), annotates it into a staging
+input (S3: the planner's download in the spool when the job names one, else a local copy
+checked against the planned digest), annotates it into a staging
 file, hashes it, publishes it under its final name and then writes the done-sidecar. Errors
 come back as outcomes, classified: DeterministicError -> quarantine; TransientError, other
 WorkbenchErrors and OSError (I/O) -> retry; anything else is a bug, returned with its
@@ -18,6 +19,7 @@ while jobs are known to be in flight). Unset, they do nothing; nothing in produc
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import dataclasses
 import fnmatch
@@ -164,7 +166,10 @@ def _run(job: Job) -> JobOutcome:
     store = open_store(job.out_uri)
     tmp = staging / f"{job.key}.{os.getpid()}.mcap"
     try:
-        with local_copy(job.input_uri, staging) as (path, sha):
+        spooled = bool(job.input_spool) and os.path.isfile(job.input_spool)
+        source = contextlib.nullcontext((Path(job.input_spool), None)) if spooled \
+            else local_copy(job.input_uri, staging)
+        with source as (path, sha):
             if sha is not None and sha != job.input_sha256:
                 raise InputChangedError(f"{job.input_uri} changed since the batch was planned "
                                         f"(sha256 {sha[:12]}, planned {job.input_sha256[:12]})")
