@@ -499,4 +499,79 @@ def test_the_spool_grants_slots_in_source_order(tmp_path, s3_server):
     assert blocked.is_alive()
     spool.close()
     blocked.join(10)
-    assert isinstance(results[0], SpoolClosed) and not (tmp_path / "spool").exists()
+    assert isinstance(results[0], SpoolClosed)
+    assert Path(path3).exists()  # close stops and wakes; remove deletes
+    spool.remove()
+    assert not (tmp_path / "spool").exists()
+
+
+def test_a_spool_it_cannot_write_hashes_by_streaming(tmp_path, s3_server):
+    """The spool's disk fails (here its folder is a file): the input is hashed by streaming,
+    with a warning, and is not taken for unreadable; its slot is free again."""
+    from workbench.batch.spool import Spool
+
+    s3_server.pipe("s3://fleet/in/a.mcap", b"a" * 100)
+    spool = Spool(tmp_path / "spool", slots=1)
+    (tmp_path / "spool").rmdir()
+    (tmp_path / "spool").write_text("not a folder")
+    with pytest.warns(UserWarning, match="hashed by streaming"):
+        got = spool.fetch("s3://fleet/in/a.mcap", spool.ticket())
+    assert got == hashlib.sha256(b"a" * 100).hexdigest()
+    with pytest.warns(UserWarning):  # the slot was given back: the next ticket is served
+        assert spool.fetch("s3://fleet/in/a.mcap", spool.ticket()) == got
+    spool.remove()
+
+
+def test_an_s3_job_in_backoff_gives_its_download_back(tmp_path, ckpt, s3_server, monkeypatch):
+    """One worker, a log that fails transiently: while it waits out its backoff it holds no
+    spool slot (the other logs go on), and its retries download it themselves."""
+    fs = s3_server
+    for p in make_logs(tmp_path / "logs", 3):
+        fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
+    monkeypatch.setenv(TRANSIENT_ENV, "drive0.mcap")
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=ckpt, max_attempts=3,
+                      backoff_s=0.05, state_dir=str(tmp_path / "state"))
+    fs.requests.lines.clear()
+    jobs = by_name(quiet(run_batch, ["s3://fleet/raw"], cfg))
+    assert jobs["drive0.mcap"]["status"] == "failed" and jobs["drive0.mcap"]["attempts"] == 3
+    assert jobs["drive1.mcap"]["status"] == jobs["drive2.mcap"]["status"] == "done"
+    gets = [fs.requests.gets(f"/fleet/raw/drive{k}.mcap") for k in range(3)]
+    assert gets == [3, 1, 1]  # the planner's download, then one per retry
+    assert not (tmp_path / "state" / "spool").exists()
+
+
+def test_an_interrupted_plan_leaves_no_download_waiting(tmp_path, ckpt, s3_server):
+    """Ctrl-C while the plan is still being set up (here on the third ledger look-up): the
+    exception propagates, no digest thread is left waiting for a slot (the interpreter would
+    hang at exit) and the spool is gone."""
+    import threading
+
+    from workbench.batch.ledger import Ledger
+    from workbench.batch.plan import PlanStream
+    from workbench.batch.sources import resolve_sources
+    from workbench.batch.spool import Spool
+    from workbench.batch.store import open_store
+
+    fs = s3_server
+    for p in make_logs(tmp_path / "logs", 5):
+        fs.put_file(str(p), f"s3://fleet/raw/{p.name}")
+
+    class Interrupted(Ledger):
+        calls = 0
+
+        def cached_digest(self, uri, stamp):
+            Interrupted.calls += 1
+            if Interrupted.calls == 3:
+                raise KeyboardInterrupt
+            return super().cached_digest(uri, stamp)
+
+    ledger = Interrupted(tmp_path / "state")
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            PlanStream(resolve_sources(["s3://fleet/raw"]), store=open_store(str(tmp_path / "o")),
+                       ledger=ledger, weights=ckpt, checkpoint_sha256="0" * 64,
+                       config=AnnotateConfig(), spool=Spool(tmp_path / "state" / "spool", 1))
+    finally:
+        ledger.close()
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("batch-digest")]
+    assert not (tmp_path / "state" / "spool").exists()

@@ -143,8 +143,9 @@ def _make_engine(cfg: BatchConfig, weights: str, faults: dict[str, str]):
                        faults=faults, job_timeout_s=cfg.job_timeout_s)
 
 
-def _clean_staging(out: str) -> None:
-    """Leftovers of killed workers (ours: the lock is held, so none is alive)."""
+def _clean_staging(out: str, state: Path) -> None:
+    """Leftovers of killed workers and drivers (ours: the lock is held, so none is alive)."""
+    shutil.rmtree(state / "spool", ignore_errors=True)
     if is_s3(out):
         return
     shutil.rmtree(Path(out) / ".batch" / "staging", ignore_errors=True)
@@ -175,7 +176,7 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
     try:
         if not config.dry_run:
             ledger.requeue_interrupted()
-            _clean_staging(config.out)
+            _clean_staging(config.out, state)
         stream = PlanStream(refs, store=store, ledger=ledger, weights=weights,
                             checkpoint_sha256=ckpt_sha, config=config.annotate,
                             force=config.force, retry_failed=config.retry_failed,
@@ -299,6 +300,10 @@ def _dispatch(stream: PlanStream, cfg: BatchConfig, ledger: Ledger, weights: str
                 prog.running -= 1
                 retry_at = _record(job, outcome, cfg, ledger, prog)
                 if retry_at is not None:
+                    if stream.spool is not None and job.input_spool and \
+                            retry_at > time.monotonic():  # no slot held through a backoff
+                        stream.spool.release(job.input_spool)
+                        job = replace(job, input_spool="")  # it downloads the input itself
                     heapq.heappush(queue, (retry_at, len(stream.refs) + report.ran, job))
                 else:
                     prog.finished_this_run += 1

@@ -98,13 +98,20 @@ class PlanStream:
     unreadable: list[Unreadable] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self._listing = self.store.listing()
         self._digests: list[str | None] = []
         self._spooled: dict[int, str] = {}  # input index -> its download in the spool
         self._next = 0  # the first input not planned yet
         self._seen: set[str] = set()
         self._futures: dict[Future, int] = {}
         self._pool = None
+        try:
+            self._start()
+        except BaseException:  # Ctrl-C or a failed listing: no download may wait for ever
+            self.close()
+            raise
+
+    def _start(self) -> None:
+        self._listing = self.store.listing()
         for i, r in enumerate(self.refs):
             hit = self.ledger.cached_digest(r.uri, r.stamp) if self.ledger is not None else None
             self._digests.append(hit)
@@ -146,7 +153,7 @@ class PlanStream:
                 self.unreadable.append(Unreadable(r.uri, f"{type(e).__name__}: {e}"))
                 self._digests[i] = ""
                 continue
-            if isinstance(sha, tuple):  # (sha256, spooled download)
+            if isinstance(sha, tuple):  # (sha256, spooled download); a str when not spooled
                 sha, self._spooled[i] = sha
             self._digests[i] = sha
             if self.ledger is not None and self.write:
@@ -170,12 +177,16 @@ class PlanStream:
     def close(self) -> None:
         """Stops hashing inputs not started yet (a batch that ends early) and empties the
         spool."""
-        if self.spool is not None:  # first: it wakes the downloads waiting for a slot
+        if self._pool is not None:  # no queued hash starts; then wake or stop the downloads
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        if self.spool is not None:
             self.spool.close()
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.shutdown(wait=True)
             self._pool = None
             self._futures.clear()
+        if self.spool is not None:  # its threads are done: nothing writes into it any more
+            self.spool.remove()
 
     def __iter__(self):
         """Every job, waiting for the digests (a dry run, or a caller that needs the whole plan)."""

@@ -87,20 +87,22 @@ def local_copy(uri: str, tmp_dir: str | Path) -> Iterator[tuple[Path, str | None
     fd, name = tempfile.mkstemp(prefix=".in.", suffix=".mcap", dir=tmp_dir)
     try:
         with os.fdopen(fd, "wb") as out:
-            sha = download(uri, out)
+            sha = download(uri, out.write)
         yield Path(name), sha
     finally:
         Path(name).unlink(missing_ok=True)
 
 
-def download(uri: str, out) -> str:
-    """Copies the S3 object `uri` into the open binary file `out`; returns its sha256 (one GET,
-    hashed as it streams)."""
+def download(uri: str, write, stop=None) -> str:
+    """Streams the S3 object `uri` into `write(block)`; returns its sha256 (one GET, hashed as
+    it streams). `stop()`, called before each block, may raise to abandon the download."""
     h = hashlib.sha256()
     with s3_filesystem().open(uri, "rb") as f:
         for block in iter(lambda: f.read(_BLOCK), b""):
+            if stop is not None:
+                stop()
             h.update(block)
-            out.write(block)
+            write(block)
     return h.hexdigest()
 
 

@@ -6,6 +6,11 @@ engine the workers share the driver's disk, so the planner writes what it hashes
 folder (under the batch's state dir) and the job carries the path: the worker annotates that
 file, which holds exactly the bytes that were hashed.
 
+A download the spool cannot write (disk full, no permission) is hashed again by streaming,
+with a warning: that input is then read twice, but it is not reported unreadable. A job that
+waits out a retry backoff gives its download back (the driver) so that it holds no slot while
+the workers are idle; its next attempt downloads the input itself.
+
 The spool holds at most `slots` downloads (the workers plus one: the next log downloads while
 every worker is busy), or the digests, which run at network speed, would copy the whole fleet
 onto the disk ahead of the workers. Slots are granted in source order (a ticket per input):
@@ -17,17 +22,23 @@ the folder when a batch starts (the ledger's lock is held: no other driver uses 
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import threading
+import warnings
 from pathlib import Path
 
-from workbench.batch.sources import download
+from workbench.batch.sources import download, sha256_of
 
 __all__ = ["Spool", "SpoolClosed"]
 
 
 class SpoolClosed(Exception):
-    """The batch ended while this download waited for a slot."""
+    """The batch ended while this download waited for a slot or ran."""
+
+
+class _LocalWriteError(Exception):
+    """Writing the spool failed (the local disk, not the S3 object)."""
 
 
 class Spool:
@@ -52,10 +63,11 @@ class Spool:
             self._tickets += 1
             return self._tickets - 1
 
-    def fetch(self, uri: str, ticket: int) -> tuple[str, str]:
+    def fetch(self, uri: str, ticket: int) -> tuple[str, str] | str:
         """Waits for `ticket`'s turn and a free slot, downloads `uri` into the spool; returns
-        (sha256, local path). Raises `SpoolClosed` once the spool is closed, and whatever the
-        download raises (the slot is then free again)."""
+        (sha256, local path), or the sha256 alone when the spool could not be written. Raises
+        `SpoolClosed` once the spool is closed, and whatever reading `uri` raises (the slot is
+        then free again)."""
         with self._cond:
             self._cond.wait_for(lambda: self._closed or
                                 (self._serving == ticket and self._free > 0))
@@ -68,12 +80,25 @@ class Spool:
             self.peak = max(self.peak, len(self._held))
             self._cond.notify_all()
         try:
-            with open(path, "wb") as out:
-                sha = download(uri, out)
+            try:
+                out = open(path, "wb")
+            except OSError as e:
+                raise _LocalWriteError(e) from e
+            with out:
+                sha = download(uri, _writer(out), stop=self._check_open)
+        except _LocalWriteError as e:
+            self.release(path)
+            warnings.warn(f"batch spool {self.folder}: {e.__cause__}; {uri} is hashed by "
+                          f"streaming instead, and its worker downloads it again", stacklevel=2)
+            return sha256_of(uri)
         except BaseException:
             self.release(path)
             raise
         return sha, path
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise SpoolClosed(str(self.folder))
 
     def release(self, path: str) -> None:
         """Deletes a download and frees its slot (a path not held, or "", is ignored)."""
@@ -83,12 +108,28 @@ class Spool:
             self._held.discard(path)
             self._free += 1
             self._cond.notify_all()
-        Path(path).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # a spool whose disk failed: nothing to delete
+            Path(path).unlink(missing_ok=True)
 
     def close(self) -> None:
-        """Wakes every waiting download (they raise `SpoolClosed`) and deletes the folder."""
+        """Wakes every waiting download and stops the running ones (they raise `SpoolClosed`).
+        Call `remove` once their threads are done."""
         with self._cond:
             self._closed = True
-            self._held.clear()
             self._cond.notify_all()
+
+    def remove(self) -> None:
+        """Closes the spool and deletes its folder with every download in it."""
+        self.close()
+        with self._cond:
+            self._held.clear()
         shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _writer(out):
+    def write(block) -> None:
+        try:
+            out.write(block)
+        except OSError as e:
+            raise _LocalWriteError(e) from e
+    return write

@@ -158,7 +158,6 @@ def _run(job: Job) -> JobOutcome:
         raise CheckpointError(f"{job.weights} changed since the batch was planned "
                               f"(sha256 {_STATE['checkpoint_sha256'][:12]}, planned "
                               f"{job.checkpoint_sha256[:12]})")
-    _inject_faults(job)
     staging = staging_dir(job.out_uri)
     if not is_s3(job.input_uri) and stamp_of(job.input_uri) != job.input_stamp:
         raise InputChangedError(f"{job.input_uri} changed since the batch was planned; "
@@ -170,6 +169,7 @@ def _run(job: Job) -> JobOutcome:
         source = contextlib.nullcontext((Path(job.input_spool), None)) if spooled \
             else local_copy(job.input_uri, staging)
         with source as (path, sha):
+            _inject_faults(job)  # with the input in hand, where real annotate errors happen
             if sha is not None and sha != job.input_sha256:
                 raise InputChangedError(f"{job.input_uri} changed since the batch was planned "
                                         f"(sha256 {sha[:12]}, planned {job.input_sha256[:12]})")
