@@ -80,8 +80,8 @@ class Spool:
             self.peak = max(self.peak, len(self._held))
             self._cond.notify_all()
         try:
-            try:
-                out = open(path, "wb")
+            try:  # unbuffered: a full disk fails in `write` (8 MiB blocks), not at close
+                out = open(path, "wb", buffering=0)
             except OSError as e:
                 raise _LocalWriteError(e) from e
             with out:
