@@ -147,12 +147,12 @@ def _compiled(view: np.ndarray, columns: list[tuple[str, int]], times: dict, n_o
     if view.flags.c_contiguous:
         view = view.reshape(-1)
     n_points = view.size
-    spec = _SPECS.get((view.dtype, tuple(times.items())))
+    key = (view.dtype, tuple(times.items()))
+    spec = _SPECS.get(key)
     if spec is None:
-        spec = _spec(view.dtype, columns, times)
         if len(_SPECS) >= 64:
             _SPECS.clear()
-        _SPECS[(view.dtype, tuple(times.items()))] = spec
+        spec = _SPECS[key] = _spec(view.dtype, columns, times)
     if (spec[1::4] < 0).any():  # a field of a type the kernel does not know: numpy's path
         return None
     cols = np.empty((n_out, n_points), np.float32)

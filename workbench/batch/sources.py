@@ -66,12 +66,9 @@ def stamp_of(uri: str) -> str:
 
 def sha256_of(uri: str) -> str:
     """Hex sha256 of the file's bytes, streamed in 8 MiB blocks."""
-    h = hashlib.sha256()
     opener = s3_filesystem().open if is_s3(uri) else open
     with opener(uri, "rb") as f:
-        for block in iter(lambda: f.read(_BLOCK), b""):
-            h.update(block)
-    return h.hexdigest()
+        return _hash_stream(f)
 
 
 @contextlib.contextmanager
@@ -96,12 +93,18 @@ def local_copy(uri: str, tmp_dir: str | Path) -> Iterator[tuple[Path, str | None
 def download(uri: str, write, stop=None) -> str:
     """Streams the S3 object `uri` into `write(block)`; returns its sha256 (one GET, hashed as
     it streams). `stop()`, called before each block, may raise to abandon the download."""
-    h = hashlib.sha256()
     with s3_filesystem().open(uri, "rb") as f:
-        for block in iter(lambda: f.read(_BLOCK), b""):
-            if stop is not None:
-                stop()
-            h.update(block)
+        return _hash_stream(f, write, stop)
+
+
+def _hash_stream(f, write=None, stop=None) -> str:
+    """sha256 of what `f` reads, in _BLOCK pieces, each handed to `write` (see `download`)."""
+    h = hashlib.sha256()
+    for block in iter(lambda: f.read(_BLOCK), b""):
+        if stop is not None:
+            stop()
+        h.update(block)
+        if write is not None:
             write(block)
     return h.hexdigest()
 

@@ -48,7 +48,6 @@ class Spool:
         self.folder = Path(folder)
         shutil.rmtree(self.folder, ignore_errors=True)  # a killed driver's leftovers
         self.folder.mkdir(parents=True)
-        self.slots = slots
         self.peak = 0  # the most downloads held at once
         self._cond = threading.Condition()
         self._free = slots
