@@ -7,11 +7,12 @@ from typing import Sequence
 
 from readers.cloud import CloudDecoder
 from readers.foxglove_cloud import FoxglovePointCloudDecoder
-from readers.pointcloud2 import PointCloud2Decoder
+from readers.pointcloud2 import PointCloud2Decoder, PointCloud2Ros1Decoder
 
 __all__ = ["DECODERS", "find_decoder", "looks_like_cloud"]
 
-DECODERS: tuple[CloudDecoder, ...] = (PointCloud2Decoder(), FoxglovePointCloudDecoder())
+DECODERS: tuple[CloudDecoder, ...] = (PointCloud2Decoder(), PointCloud2Ros1Decoder(),
+                                      FoxglovePointCloudDecoder())
 
 
 def find_decoder(schema_encoding: str, schema_name: str,

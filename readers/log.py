@@ -32,6 +32,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from readers.bags import open_source
 from readers.cloud import CloudDecoder, DecodedCloud
 from readers.decoders import DECODERS, find_decoder
 from readers.discovery import (Candidates, find_candidates, list_channels, select_lidar,
@@ -97,16 +98,17 @@ def open_log(
     PoseInFrame). Either is auto-detected when the log has exactly one candidate. Raises
     `NotMcapError`, `SourceNotFoundError`, `AmbiguousSourceError` or `UnknownSchemaError`.
     `path` may be an already opened `McapSource`, so a caller that inspected the log first does
-    not open (or, for a log without a summary, scan) it again.
+    not open (or, for a log without a summary, scan) it again. A ROS bag (`readers.bags`) is
+    converted into a temporary MCAP that lives as long as the returned `Log`.
     """
-    source = path if isinstance(path, McapSource) else McapSource(path)
+    source = path if isinstance(path, McapSource) else open_source(path)
     channels = list_channels(source)
     cands = find_candidates(channels, decoders)
-    lidar = select_lidar(source.path, channels, cands, decoders, lidar_topic)
+    lidar = select_lidar(source.input_path, channels, cands, decoders, lidar_topic)
     if pose_source == "none":
         poses = PoseSource(PoseKind.NONE, "none", ())
     else:
-        poses = select_pose_source(source.path, channels, cands, pose_source)
+        poses = select_pose_source(source.input_path, channels, cands, pose_source)
     decoder = find_decoder(lidar.schema_encoding, lidar.schema_name, decoders)
     assert decoder is not None
     return Log(source, lidar.topic, decoder, poses, cands, world_frame=world_frame,
@@ -121,7 +123,7 @@ class Log:
     def __init__(self, source: McapSource, lidar_topic: str, decoder: CloudDecoder,
                  pose_source: PoseSource, candidates: Candidates, *, world_frame, start_ns,
                  end_ns, untwist, tolerance_ns, on_missing_pose, lookahead_ns) -> None:
-        self.path = source.path
+        self.path = source.input_path
         self.lidar_topic = lidar_topic
         self.pose_source = pose_source
         self.world_frame: str | None = world_frame

@@ -92,10 +92,15 @@ class McapSource:
     MCAP and `CorruptLogError` when nothing at all can be salvaged.
 
     `recover=True` forces the scan path even for a file that looks healthy.
+    `input_path` and `input_format` name the log the user gave: this file, or the bag that a
+    `readers.bags.ConvertedSource` converted into it.
     """
+
+    input_format = "mcap"
 
     def __init__(self, path: str | os.PathLike, recover: bool = False) -> None:
         self.path = Path(path)
+        self.input_path = self.path
         if not self.path.is_file():
             raise DeterministicError(f"{self.path} is not a file: expected an MCAP log")
         self.size = self.path.stat().st_size
@@ -122,6 +127,16 @@ class McapSource:
         self.mode = "indexed" if indexed and not recover else "scan"
         if self.mode == "scan":
             self._run_scan()
+
+    def close(self) -> None:
+        """Nothing to release here (every read opens the file itself); a converted bag removes
+        its temporary MCAP."""
+
+    def __enter__(self) -> "McapSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # -- opening -----------------------------------------------------------------------------
     def _read_header(self, f):

@@ -15,6 +15,12 @@ CDR layout (XCDR1, plain CDR; alignment counted from the end of the 4-byte encap
 A string is uint32 length (counting the NUL) then bytes; a sequence is uint32 count then items.
 `is_bigendian` (the points' byte order) is independent of the CDR encapsulation's.
 
+ROS 1 layout (`ros1` message encoding, `ros1msg` schema `sensor_msgs/PointCloud2`): the same
+fields, little-endian, packed (no encapsulation, no alignment), and a header that starts with
+`seq` uint32 and a `time` stamp of uint32 secs, uint32 nsecs; strings carry no NUL. Only this
+header differs: `parse_pointcloud2_ros1` reads it, and the payload goes through the same view
+and decode as ROS 2's.
+
 Checks (each a `DecodeError` naming what was expected and what came): a truncated header,
 width*height > 10M points, point_step > 4096 bytes, a field outside point_step, an unknown
 datatype, row_step < width*point_step, len(data) != height*row_step, no x/y/z.
@@ -36,9 +42,12 @@ __all__ = [
     "MAX_POINT_STEP",
     "PointCloud2Decoder",
     "PointCloud2Header",
+    "PointCloud2Ros1Decoder",
     "PointField",
     "decode_pointcloud2",
+    "decode_pointcloud2_ros1",
     "parse_pointcloud2",
+    "parse_pointcloud2_ros1",
     "structured_view",
 ]
 
@@ -52,6 +61,9 @@ DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "
 _U32 = {"<": struct.Struct("<I").unpack_from, ">": struct.Struct(">I").unpack_from}
 _STAMP = {"<": struct.Struct("<iI").unpack_from, ">": struct.Struct(">iI").unpack_from}
 _HW = {"<": struct.Struct("<II").unpack_from, ">": struct.Struct(">II").unpack_from}
+_ROS1_HEAD = struct.Struct("<III").unpack_from  # header.seq, stamp.secs, stamp.nsecs
+_ROS1_DIMS = struct.Struct("<III").unpack_from
+_ROS1_FIELD = struct.Struct("<IBI").unpack_from  # offset, datatype, count (packed: 9 bytes)
 
 
 @dataclass(frozen=True)
@@ -178,9 +190,60 @@ def structured_view(buf, h: PointCloud2Header) -> np.ndarray:
                       strides=(row_step, h.point_step))
 
 
+def parse_pointcloud2_ros1(buf) -> PointCloud2Header:
+    """Parse the ROS 1 header of a PointCloud2 payload (bytes or memoryview)."""
+    n = len(buf)
+
+    def string(p: int) -> tuple[str, int]:
+        (length,) = _U32["<"](buf, p)
+        p += 4
+        if length > n - p:
+            raise DecodeError(f"PointCloud2 (ros1): string of {length} bytes at offset {p} runs "
+                              f"past the {n}-byte message")
+        return bytes(buf[p:p + length]).decode("utf-8", "replace"), p + length
+
+    try:
+        _seq, sec, nsec = _ROS1_HEAD(buf, 0)
+        frame_id, pos = string(12)
+        height, width, nfields = _ROS1_DIMS(buf, pos)
+        pos += 12
+        if nfields > _MAX_FIELDS:
+            raise DecodeError(f"PointCloud2 (ros1): {nfields} fields; expected at most "
+                              f"{_MAX_FIELDS}")
+        fields = []
+        for _ in range(nfields):
+            name, pos = string(pos)
+            offset, datatype, count = _ROS1_FIELD(buf, pos)
+            pos += 9
+            fields.append(PointField(name, offset, datatype, count))
+        is_bigendian = buf[pos] != 0
+        point_step, row_step, data_size = _ROS1_DIMS(buf, pos + 1)
+        pos += 13
+        if data_size > n - pos:
+            raise DecodeError(f"PointCloud2 (ros1): data of {data_size} bytes at offset {pos} "
+                              f"runs past the {n}-byte message")
+        is_dense = pos + data_size < n and buf[pos + data_size] != 0
+    except (struct.error, IndexError):
+        raise DecodeError(f"PointCloud2 (ros1): message truncated ({n} bytes) inside its "
+                          f"header") from None
+    return PointCloud2Header(
+        stamp_ns=sec * 1_000_000_000 + nsec, frame_id=frame_id, height=height, width=width,
+        fields=tuple(fields), is_bigendian=is_bigendian, point_step=point_step,
+        row_step=row_step, is_dense=is_dense, data_offset=pos, data_size=data_size,
+    )
+
+
 def decode_pointcloud2(data) -> DecodedCloud:
     """A PointCloud2 CDR payload -> `DecodedCloud` (points in `frame_id`)."""
-    h = parse_pointcloud2(data)
+    return _decode(data, parse_pointcloud2(data))
+
+
+def decode_pointcloud2_ros1(data) -> DecodedCloud:
+    """A PointCloud2 ROS 1 payload -> `DecodedCloud` (points in `frame_id`)."""
+    return _decode(data, parse_pointcloud2_ros1(data))
+
+
+def _decode(data, h: PointCloud2Header) -> DecodedCloud:
     view = structured_view(data, h)
     points, fields, dropped = points_from_structured(view, h.stamp_ns, what="PointCloud2")
     return DecodedCloud(t_ns=h.stamp_ns, frame_id=h.frame_id, points=points, fields=fields,
@@ -195,3 +258,13 @@ class PointCloud2Decoder:
 
     def decode(self, data) -> DecodedCloud:
         return decode_pointcloud2(data)
+
+
+class PointCloud2Ros1Decoder:
+    """`CloudDecoder` for ROS 1 PointCloud2 (ros1)."""
+
+    schema_encoding = "ros1msg"
+    schema_names = ("sensor_msgs/PointCloud2",)
+
+    def decode(self, data) -> DecodedCloud:
+        return decode_pointcloud2_ros1(data)

@@ -10,6 +10,9 @@ Supported (schema encoding, schema name):
   static mount chain (lidar -> base_link on /tf_static gives base_link), or to the LiDAR frame
   itself when it has no mount.
 `foxglove.PosesInFrame` is a path (many poses at one time), not an ego pose: it is not a source.
+ROS 1 (`ros1msg` schemas, `ros1` messages) has the same sources under their ROS 1 names
+(`tf2_msgs/TFMessage`, and `tf/tfMessage` of the older tf package, `nav_msgs/Odometry`,
+`geometry_msgs/PoseStamped`), decoded by `mcap_ros1`; its stamps are `secs`/`nsecs`.
 
 Frame ids lose a leading "/" (ROS 1 style), as tf2 does. An all-zero protobuf quaternion is the
 proto3 default for "unset" and is read as identity.
@@ -18,6 +21,7 @@ proto3 default for "unset" and is read as identity.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
@@ -41,7 +45,12 @@ class PoseKind(enum.Enum):
 _ROS_TF = ("ros2msg", "tf2_msgs/msg/TFMessage")
 _FOX_TF = ("protobuf", "foxglove.FrameTransform")
 _FOX_TFS = ("protobuf", "foxglove.FrameTransforms")
+_ROS1_NAMES = {  # ROS 1 schema name -> the kind of pose it carries
+    "tf2_msgs/TFMessage": PoseKind.TF, "tf/tfMessage": PoseKind.TF,
+    "nav_msgs/Odometry": PoseKind.ODOMETRY, "geometry_msgs/PoseStamped": PoseKind.POSE_STAMPED,
+}
 _SCHEMA_KINDS = {
+    **{("ros1msg", name): kind for name, kind in _ROS1_NAMES.items()},
     _ROS_TF: PoseKind.TF,
     ("ros2msg", "tf2_msgs/TFMessage"): PoseKind.TF,
     _FOX_TF: PoseKind.TF,
@@ -105,6 +114,10 @@ def _ros_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def _ros1_ns(stamp) -> int:  # genpy's Time
+    return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
+
+
 def _pb_ns(ts) -> int:
     return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
 
@@ -120,21 +133,22 @@ def _v(v) -> tuple:
     return (v.x, v.y, v.z)
 
 
-# Each extractor: decoded message -> [(parent, child, t_ns, q_xyzw, t_xyz)].
-def _ros_tf(m) -> list:
-    return [(tr.header.frame_id, tr.child_frame_id, _ros_ns(tr.header.stamp),
+# Each extractor: decoded message -> [(parent, child, t_ns, q_xyzw, t_xyz)]. The ROS ones
+# take the stamp reader too: ROS 2 and ROS 1 messages differ only in their time fields.
+def _ros_tf(m, ns=_ros_ns) -> list:
+    return [(tr.header.frame_id, tr.child_frame_id, ns(tr.header.stamp),
              _q(tr.transform.rotation, False), _v(tr.transform.translation))
             for tr in m.transforms]
 
 
-def _ros_odom(m) -> list:
+def _ros_odom(m, ns=_ros_ns) -> list:
     p = m.pose.pose
-    return [(m.header.frame_id, m.child_frame_id or BODY, _ros_ns(m.header.stamp),
+    return [(m.header.frame_id, m.child_frame_id or BODY, ns(m.header.stamp),
              _q(p.orientation, False), _v(p.position))]
 
 
-def _ros_pose(m) -> list:
-    return [(m.header.frame_id, BODY, _ros_ns(m.header.stamp), _q(m.pose.orientation, False),
+def _ros_pose(m, ns=_ros_ns) -> list:
+    return [(m.header.frame_id, BODY, ns(m.header.stamp), _q(m.pose.orientation, False),
              _v(m.pose.position))]
 
 
@@ -158,6 +172,9 @@ _EXTRACTORS: dict[tuple[str, str], Callable[[Any], list]] = {
     ("ros2msg", "geometry_msgs/msg/PoseStamped"): _ros_pose,
     ("ros2msg", "geometry_msgs/PoseStamped"): _ros_pose,
     _FOX_TF: _fox_tf, _FOX_TFS: _fox_tfs, ("protobuf", "foxglove.PoseInFrame"): _fox_pose,
+    **{("ros1msg", name): functools.partial(
+        {PoseKind.TF: _ros_tf, PoseKind.ODOMETRY: _ros_odom, PoseKind.POSE_STAMPED: _ros_pose}[kind],
+        ns=_ros1_ns) for name, kind in _ROS1_NAMES.items()},
 }
 
 
@@ -166,9 +183,10 @@ class PoseMessageReader:
 
     def __init__(self) -> None:
         from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
+        from mcap_ros1.decoder import DecoderFactory as Ros1Decoders
         from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
 
-        self._factories = (Ros2Decoders(), ProtobufDecoders())
+        self._factories = (Ros2Decoders(), Ros1Decoders(), ProtobufDecoders())
         self._decoders: dict[int, tuple[Callable, Callable]] = {}
 
     def _decoder(self, schema, channel) -> tuple[Callable, Callable]:

@@ -114,7 +114,7 @@ def test_named_lidar_topic_with_wrong_schema(tmp_path):
 
 def test_not_mcap(tmp_path):
     """A file that is not MCAP is a NotMcapError."""
-    (tmp_path / "a.mcap").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 100)
+    (tmp_path / "a.mcap").write_bytes(b"PK\x03\x04" + b"\0" * 100)  # (a ROS bag is read)
     with pytest.raises(NotMcapError):
         open_log(tmp_path / "a.mcap")
 

@@ -1,23 +1,45 @@
 """The `workbench` command line. Turns flags into configs and calls library functions; no logic.
 
-Each command imports its library lazily, so `workbench --help` stays fast.
+Each command imports its library lazily, so `workbench --help` stays fast. `main` (the
+console script) also gives the process its CLI manners: SIGTERM cleans up as Ctrl-C does,
+warnings and usage errors are one line each.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
+import warnings
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from workbench import __version__
-from workbench.errors import WorkbenchError
+from workbench.errors import ConfigError, WorkbenchError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="markdown",
-                  help="AMDNet motion detection over MCAP LiDAR logs.")
-import_app = typer.Typer(no_args_is_help=True, help="Convert datasets into MCAP logs.")
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="markdown")
+import_app = typer.Typer(no_args_is_help=True, help="Convert datasets into MCAP logs.\n\n"
+                         "Example: `workbench import kitti ~/data/kitti-odometry -s 00 -o kitti00.mcap`")
 app.add_typer(import_app, name="import")
+
+
+def _flags_take_no_value() -> None:
+    """typer's rich help prints a type after every option, flags included (`--force <bool>`), as
+    if they took a value; its plain help leaves flags bare, and so does ours."""
+    option = typer.core.TyperOption
+    display_type = getattr(option, "display_type_rich", None)
+    if display_type is None or getattr(display_type, "_flags_bare", False):
+        return
+
+    def bare_flags(self, ctx):
+        return None if self.is_flag else display_type(self, ctx)
+
+    bare_flags._flags_bare = True
+    option.display_type_rich = bare_flags
+
+
+_flags_take_no_value()
 
 
 def _fail(err: Exception) -> None:
@@ -25,11 +47,29 @@ def _fail(err: Exception) -> None:
     raise typer.Exit(code=2)
 
 
-@app.callback()
-def _main(version: bool = typer.Option(False, "--version", help="Print the version and exit.")):
-    if version:
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _print_version(value: bool) -> None:
+    if value:
         typer.echo(__version__)
         raise typer.Exit()
+
+
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_print_version,
+                                       is_eager=True, expose_value=False,
+                                       help="Print the version and exit.")):
+    """AMDNet motion detection over MCAP LiDAR logs.
+
+    Examples:
+
+    ```
+    workbench simulate --preset demo -o demo.mcap
+    workbench annotate demo.mcap --rrd demo.rrd && workbench view demo.rrd
+    ```
+    """
 
 
 # Commands are added below, one function each.
@@ -46,6 +86,13 @@ def info_cmd(
     """Channels, schemas, counts, duration, LiDAR/pose sources and health of a log.
 
     Exits 0 whatever the log's health (it is reported); 2 when PATH is not an MCAP log.
+
+    Examples:
+
+    ```
+    workbench info drive.mcap
+    workbench info drive.mcap --quick --json
+    ```
     """
     import json
 
@@ -87,7 +134,15 @@ def annotate_cmd(
     """Write LOG.motion.mcap: every input record plus velocity grids, objects and tracks.
 
     Exit code 0 when the whole log was read, 3 when it was damaged (annotated as far as it
-    could be read; the summary says what was lost), 2 on an error."""
+    could be read; the summary says what was lost), 2 on an error.
+
+    Examples:
+
+    ```
+    workbench annotate drive.mcap --rrd drive.rrd
+    workbench annotate drive.mcap -o part.motion.mcap --start 10 --end 40
+    ```
+    """
     from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
     from workbench.outputs import Encoding
     from workbench.progress import annotate_progress, print_annotate_summary
@@ -129,21 +184,35 @@ def view_cmd(
     screenshot: Optional[Path] = typer.Option(None, "--screenshot",
                                               help="Render headless and save this PNG."),
     every: int = typer.Option(1, "--every", help="Log every K-th frame (.mcap input)."),
-    start: int = typer.Option(0, "--start", help="First frame index (.mcap input)."),
-    end: Optional[int] = typer.Option(None, "--end", help="Last frame index, inclusive."),
+    first_frame: int = typer.Option(0, "--first-frame", help="First frame index (.mcap input)."),
+    last_frame: Optional[int] = typer.Option(None, "--last-frame",
+                                             help="Last frame index, inclusive."),
+    start: Optional[int] = typer.Option(None, "--start", hidden=True, help="Old --first-frame."),
+    end: Optional[int] = typer.Option(None, "--end", hidden=True, help="Old --last-frame."),
     point_every: int = typer.Option(1, "--point-every", help="Keep every K-th point."),
     max_points: int = typer.Option(0, "--max-points", help="At most N points per frame (0: all)."),
     max_speed: float = typer.Option(10.0, "--max-speed", help="Speed of full HSV saturation, m/s."),
     window_size: str = typer.Option("1600x900", "--window-size", help="Screenshot size WxH."),
 ):
-    """Open a recording (or render an annotated log) in rerun; --web serves it, --screenshot saves a PNG."""
+    """Open a recording (or render an annotated log) in rerun; --web serves it, --screenshot saves a PNG.
+
+    Examples:
+
+    ```
+    workbench view drive.rrd
+    workbench view drive.motion.mcap --first-frame 100 --last-frame 200 --web
+    ```
+    """
     from viz.recorder import VizConfig
     from viz.view import view
 
-    config = VizConfig(max_speed_mps=max_speed, frame_start=start, frame_end=end,
+    # Frame indices, named apart from annotate's --start/--end, which are seconds.
+    first_frame = first_frame if start is None else start
+    last_frame = last_frame if end is None else end
+    config = VizConfig(max_speed_mps=max_speed, frame_start=first_frame, frame_end=last_frame,
                        frame_every=every, point_every=point_every, max_points=max_points)
     out = view(path, web=web, bind=bind, port=port, web_port=web_port, screenshot_to=screenshot,
-               config=config, window_size=window_size)
+               frame=frame, config=config, window_size=window_size)
     if out is not None:
         typer.echo(f"wrote {out}")
 
@@ -154,6 +223,8 @@ def train_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Run folder: checkpoints, loss log, cache."),
     steps: int = typer.Option(400_000, "--steps", help="Total optimiser steps (across resumes)."),
     batch: int = typer.Option(4, "--batch", help="Sequences per batch."),
+    frame: Optional[int] = typer.Option(None, "--frame", help="The frame a --screenshot shows "
+                                        "(default: the one with the most moving objects)."),
     sweeps: int = typer.Option(5, "--sweeps", help="Sweeps per sequence."),
     crop_m: float = typer.Option(32.0, "--crop-m", help="Side of the random square BEV crop, m."),
     lr: float = typer.Option(3e-4, "--lr", help="Adam learning rate."),
@@ -189,7 +260,15 @@ def train_cmd(
              "they move, static otherwise). Add parked_car for the simulator's parked cars."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
-    """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log."""
+    """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log.
+
+    Examples:
+
+    ```
+    workbench train logs/*.mcap -o runs/a --steps 20000
+    workbench train logs/*.mcap -o runs/a --steps 40000 --resume
+    ```
+    """
     from workbench.model import ModelConfig
     from workbench.sim.config import parse_enum
     from workbench.train import LabelSource, TrainConfig, train
@@ -223,7 +302,14 @@ def average_weights_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Output .safetensors."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ):
-    """Average the weights of several checkpoints of one run into one checkpoint."""
+    """Average the weights of several checkpoints of one run into one checkpoint.
+
+    Examples:
+
+    ```
+    workbench average-weights runs/a/checkpoints/step_000390*.safetensors -o avg.safetensors
+    ```
+    """
     from workbench.model import average_checkpoints
 
     path = average_checkpoints(checkpoints, out, overwrite=force)
@@ -240,7 +326,15 @@ def simulate_cmd(
     encoding: str = typer.Option("ros2", "--encoding", help="ros2 | foxglove."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ):
-    """Simulate a labelled LiDAR log (ground truth on /gt/points, /gt/boxes, /gt/detections)."""
+    """Simulate a labelled LiDAR log (ground truth on /gt/points, /gt/boxes, /gt/detections).
+
+    Examples:
+
+    ```
+    workbench simulate --preset demo -o demo.mcap
+    workbench simulate --preset train --seed 3 --duration-s 60 -o train3.mcap
+    ```
+    """
     from workbench.sim import preset_config, simulate_log
     from workbench.sim.config import Encoding, parse_enum
 
@@ -285,7 +379,15 @@ def eval_cmd(
 
     Table 1 of the paper (EPE, EPE-dyn, AP, with and without road) plus Threeway and dynamic
     normalised EPE and ms/sweep, for checkpoints and baselines over labelled logs; and the
-    checkpoints' moving objects and tracks (precision, recall, MOTA, ID switches)."""
+    checkpoints' moving objects and tracks (precision, recall, MOTA, ID switches).
+
+    Examples:
+
+    ```
+    workbench eval --preset benchmark -o results
+    workbench eval labelled/*.mcap -o results --weights mine=runs/a/final.safetensors
+    ```
+    """
     from workbench.eval import EvalConfig, MetricsConfig, ObjectMetricsConfig, run_eval
     from workbench.eval import simulate_benchmark as simulate
     from workbench.model import default_weights_path
@@ -326,7 +428,8 @@ def eval_cmd(
 def batch_cmd(
     srcs: list[str] = typer.Argument(..., help="Logs: files, folders (recursive *.mcap), globs, "
                                                "URI list files (.txt/.list), s3:// prefixes."),
-    out: Optional[str] = typer.Option(None, "--out", help="Output folder (local or s3://)."),
+    out: Optional[str] = typer.Option(None, "--out", help="Output folder, local or s3:// "
+                                                         "(required)."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1,
                                           help="Worker processes / Ray actors (default: cores)."),
     engine: str = typer.Option("local", "--engine", help="local | ray."),
@@ -352,7 +455,16 @@ def batch_cmd(
     """Annotate many logs into OUT, resumably: a re-run skips what is done.
 
     `workbench batch status DIR` is `workbench batch-status DIR`. Exit code 0 when every log
-    is done, 3 when some failed or are quarantined (see `batch-status`), 2 on an error."""
+    is done, 3 when some failed or are quarantined (see `batch-status`), 2 on an error.
+
+    Examples:
+
+    ```
+    workbench batch drives/ --out annotated/ --dry-run
+    workbench batch s3://fleet/2024-05/ --out s3://fleet-motion/2024-05/ --workers 8
+    ```
+    """
+    # --out is checked here, not by typer: `batch status DIR` has none.
     if srcs[0] == "status" and out is None and not Path("status").exists():
         return batch_status_cmd(srcs[1] if len(srcs) == 2 else _fail(ValueError(
             "usage: workbench batch status DIR")), state_dir=state_dir, rebuild=False,
@@ -363,7 +475,7 @@ def batch_cmd(
     from workbench.outputs import Encoding
 
     if out is None:
-        raise typer.BadParameter("--out DIR is required")
+        _fail(ConfigError("missing option --out DIR: the output folder (local or s3://)"))
     try:
         kind, enc = EngineKind(engine), Encoding(encoding)
     except ValueError:
@@ -394,7 +506,15 @@ def batch_status_cmd(
                                  help="Rebuild a lost ledger from the done-sidecars first."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ):
-    """Summary table of a batch output folder's ledger (also `workbench batch status DIR`)."""
+    """Summary table of a batch output folder's ledger (also `workbench batch status DIR`).
+
+    Examples:
+
+    ```
+    workbench batch-status annotated/
+    workbench batch status annotated/ --json
+    ```
+    """
     import json
     from dataclasses import asdict
 
@@ -419,11 +539,19 @@ def import_kitti_cmd(
     sequence: str = typer.Option("00", "--sequence", "-s", help="Sequence number, e.g. 00."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ):
-    """KITTI odometry sequence -> ROS 2 MCAP (PointCloud2 + /tf)."""
+    """KITTI odometry sequence -> ROS 2 MCAP (PointCloud2 + /tf).
+
+    Examples:
+
+    ```
+    workbench import kitti ~/data/kitti-odometry -s 00 -o kitti00.mcap
+    ```
+    """
     from workbench.importers import import_kitti
 
     s = import_kitti(dataset_dir, out, sequence=sequence, overwrite=force)
-    typer.echo(f"wrote {s.path}: {s.sweeps} sweeps, {s.points} points, {s.duration_s:.2f} s")
+    typer.echo(f"wrote {s.path}: {_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')} over "
+               f"{s.duration_s:.2f} s")
 
 
 @import_app.command("av2")
@@ -432,17 +560,42 @@ def import_av2_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ):
-    """Argoverse 2 sensor log -> ROS 2 MCAP (PointCloud2 + /tf + /gt ground truth)."""
+    """Argoverse 2 sensor log -> ROS 2 MCAP (PointCloud2 + /tf + /gt ground truth).
+
+    Examples:
+
+    ```
+    workbench import av2 ~/data/av2/sensor/val/7fab2350 -o av2-7fab2350.mcap
+    ```
+    """
     from workbench.importers import import_av2
 
     s = import_av2(log_dir, out, overwrite=force)
-    typer.echo(f"wrote {s.path}: {s.sweeps} sweeps, {s.points} points, {s.duration_s:.2f} s, "
-               f"ground truth for {s.notes['gt_sweeps']} sweeps")
+    typer.echo(f"wrote {s.path}: {_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')} over "
+               f"{s.duration_s:.2f} s, ground truth for {_plural(s.notes['gt_sweeps'], 'sweep')}")
+
+
+# typer vendors click in newer releases: its usage errors are whatever typer.BadParameter is.
+_ClickException = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+_signalled: list[int] = []
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as one line in the CLI's style, without the source path and code line."""
+    typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+
+
+def _terminate(signum, frame) -> None:
+    """SIGTERM takes Ctrl-C's path (KeyboardInterrupt): every `with` and `finally` on the way
+    out runs, so temp files are removed and threads and children stopped."""
+    signal.signal(signum, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    _signalled.append(signum)
+    raise KeyboardInterrupt
 
 
 def main() -> None:  # pragma: no cover
     try:
-        app()
+        code = app(standalone_mode=False)
     except WorkbenchError as e:
         # Outside the typer app a typer.Exit would surface as a traceback: exit directly.
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
@@ -450,4 +603,28 @@ def main() -> None:  # pragma: no cover
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    main()
+    """The console script: `app` with the process manners of the module docstring."""
+    before = signal.signal(signal.SIGTERM, _terminate), warnings.showwarning
+    warnings.showwarning = _show_warning
+    try:
+        _run()
+    finally:
+        signal.signal(signal.SIGTERM, before[0])
+        warnings.showwarning = before[1]
+
+
+def _run() -> None:
+    except _ClickException as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # the help was printed
+            sys.exit(e.exit_code)
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        typer.secho(f"error: {e.format_message()}{hint}", fg=typer.colors.RED, err=True)
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        typer.secho("aborted", err=True)
+        sys.exit(1)
+    if _signalled:
+        sys.exit(128 + _signalled[0])
+    sys.exit(code if isinstance(code, int) else 0)

@@ -8,6 +8,11 @@ order). `render(info)` prints it as rich tables; `info_to_json(info)` gives plai
 
 A damaged log is reported, not refused: only a file that is not MCAP at all raises
 (`NotMcapError`), and one with nothing salvageable (`CorruptLogError`).
+
+ROS bags (a rosbag2 folder or `.db3`, a ROS 1 `.bag`) are described through the MCAP they convert
+to (`readers.bags`): channels, schemas and sources are the bag's, `input_format` says what it
+was, `size_bytes` is the bag's size, and chunks and health are those of the conversion (a bag that
+cannot be read raises `CorruptLogError` instead).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from readers.bags import open_source
 from readers.decoders import DECODERS, find_decoder
 from readers.discovery import ChannelInfo, find_candidates
 from readers.mcap_io import LogHealth, McapSource
@@ -70,6 +76,7 @@ class LogInfo:
     undecodable_lidar: tuple[str, ...]
     pose_sources: tuple[str, ...]  # `PoseSource.describe()` of each candidate
     health: LogHealth
+    input_format: str = "mcap"  # or "rosbag2", "ros1 bag": converted to MCAP for reading
 
     @property
     def duration_s(self) -> float:
@@ -105,7 +112,11 @@ def log_info(path: str | os.PathLike, *, sample_sweeps: int = 10,
              full_check: bool = True) -> LogInfo:
     """Describe the log at `path`. `full_check` reads every byte once (CRCs, time order);
     without it only the footer, summary and chunk headers are looked at."""
-    source = McapSource(path)
+    with open_source(path) as source:
+        return _describe(Path(path), source, sample_sweeps, full_check)
+
+
+def _describe(path: Path, source: McapSource, sample_sweeps: int, full_check: bool) -> LogInfo:
     if full_check:
         source.check()
     counts = source.channel_message_counts
@@ -121,7 +132,7 @@ def log_info(path: str | os.PathLike, *, sample_sweeps: int = 10,
     chunks = source.chunks
     header = source.header
     return LogInfo(
-        path=Path(path), size_bytes=source.size, read_mode=source.mode,
+        path=path, size_bytes=_size_on_disk(source.input_path), read_mode=source.mode,
         profile=getattr(header, "profile", "") or "", library=getattr(header, "library", "") or "",
         channels=channels,
         schemas=tuple(SchemaInfo(s.id, s.name, s.encoding, len(s.data))
@@ -132,8 +143,14 @@ def log_info(path: str | os.PathLike, *, sample_sweeps: int = 10,
                     for c in cands.lidar),
         undecodable_lidar=tuple(f"{c.topic} ({c.schema_name})" for c in cands.undecodable),
         pose_sources=tuple(p.describe() for p in cands.poses),
-        health=source.health,
+        health=source.health, input_format=source.input_format,
     )
+
+
+def _size_on_disk(path: Path) -> int:
+    if path.is_dir():  # a rosbag2 folder
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size
 
 
 def info_to_json(info: LogInfo) -> dict:
@@ -163,7 +180,9 @@ def render(info: LogInfo, console=None) -> None:
     console.print(f"[bold]{info.path}[/bold]  {_size(info.size_bytes)}, {info.message_count} "
                   f"messages, {info.duration_s:.3f} s, {info.chunks} chunks "
                   f"({', '.join(info.compression) or 'no chunks'}), read: {info.read_mode}"
-                  + (f", profile {info.profile!r}" if info.profile else ""))
+                  + (f", profile {info.profile!r}" if info.profile else "")
+                  + (f", a {info.input_format} read as MCAP"
+                     if info.input_format != "mcap" else ""))
     table = Table(title="Channels", title_justify="left")
     for col in ("topic", "schema", "encoding", "messages"):
         table.add_column(col, justify="right" if col == "messages" else "left")
