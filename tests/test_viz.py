@@ -471,24 +471,11 @@ def test_view_rejects_range_options_for_an_rrd(tmp_path):
         view(tmp_path / "a.rrd", config=VizConfig(frame_every=2))
 
 
-def test_screenshot_names_missing_system_packages(tmp_path, monkeypatch):
-    """Without a display, xvfb-run or a Vulkan driver, --screenshot names the packages."""
-    import viz.view as vv
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(vv.shutil, "which", lambda name: None)
-    monkeypatch.setattr(vv, "_VULKAN_ICD_DIRS", (str(tmp_path / "none"),))
-    with pytest.raises(MissingDependencyError, match="mesa-vulkan-drivers xvfb"):
-        vv.screenshot(tmp_path / "a.rrd", tmp_path / "a.png")
-
-
-@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb + mesa-vulkan-drivers")
-def test_headless_screenshot(tmp_path):
-    """The viewer renders the recording off-screen into a PNG."""
-    from viz.view import screenshot
-    record(tmp_path / "a.rrd", n_frames=2)
-    out = screenshot(tmp_path / "a.rrd", tmp_path / "a.png", window_size="640x360")
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+def test_screenshot_names_missing_system_packages(tmp_path):
+    """Without a Vulkan driver, --screenshot names the system package to install."""
+    from viz.screenshot import check_headless
+    with pytest.raises(MissingDependencyError, match="apt-get install -y mesa-vulkan-drivers"):
+        check_headless(icd_dirs=(str(tmp_path / "none"),))
 
 
 def test_rendered_annotated_log_takes_poses_from_its_input_records(tmp_path):

@@ -193,6 +193,8 @@ def view_cmd(
     max_points: int = typer.Option(0, "--max-points", help="At most N points per frame (0: all)."),
     max_speed: float = typer.Option(10.0, "--max-speed", help="Speed of full HSV saturation, m/s."),
     window_size: str = typer.Option("1600x900", "--window-size", help="Screenshot size WxH."),
+    frame: Optional[int] = typer.Option(None, "--frame", help="The frame a --screenshot shows "
+                                        "(default: the one with the most moving objects)."),
 ):
     """Open a recording (or render an annotated log) in rerun; --web serves it, --screenshot saves a PNG.
 
@@ -223,8 +225,6 @@ def train_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Run folder: checkpoints, loss log, cache."),
     steps: int = typer.Option(400_000, "--steps", help="Total optimiser steps (across resumes)."),
     batch: int = typer.Option(4, "--batch", help="Sequences per batch."),
-    frame: Optional[int] = typer.Option(None, "--frame", help="The frame a --screenshot shows "
-                                        "(default: the one with the most moving objects)."),
     sweeps: int = typer.Option(5, "--sweeps", help="Sweeps per sequence."),
     crop_m: float = typer.Option(32.0, "--crop-m", help="Side of the random square BEV crop, m."),
     lr: float = typer.Option(3e-4, "--lr", help="Adam learning rate."),
@@ -594,16 +594,6 @@ def _terminate(signum, frame) -> None:
 
 
 def main() -> None:  # pragma: no cover
-    try:
-        code = app(standalone_mode=False)
-    except WorkbenchError as e:
-        # Outside the typer app a typer.Exit would surface as a traceback: exit directly.
-        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
-        sys.exit(2)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    main()
     """The console script: `app` with the process manners of the module docstring."""
     before = signal.signal(signal.SIGTERM, _terminate), warnings.showwarning
     warnings.showwarning = _show_warning
@@ -615,6 +605,12 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 def _run() -> None:
+    try:
+        code = app(standalone_mode=False)
+    except WorkbenchError as e:
+        # Outside the typer app a typer.Exit would surface as a traceback: exit directly.
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
     except _ClickException as e:
         if type(e).__name__ == "NoArgsIsHelpError":  # the help was printed
             sys.exit(e.exit_code)
@@ -628,3 +624,7 @@ def _run() -> None:
     if _signalled:
         sys.exit(128 + _signalled[0])
     sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
