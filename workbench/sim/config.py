@@ -1,7 +1,10 @@
 """Simulator configuration: frozen dataclasses, one per component, units in the field names.
 
 `SimConfig` composes them. Every field is plain data so that the whole config serialises to JSON
-(`config_to_json`) and travels in the log's `motion_workbench.sim` metadata record.
+(`config_to_json`) and travels in the log's `motion_workbench.sim` metadata record. Fields made
+with `_added(default)` came after logs were published: the JSON names them only when they differ
+from their default, so a config that does not use them serialises (and simulates) byte for byte
+as before.
 """
 
 from __future__ import annotations
@@ -38,6 +41,12 @@ class Preset(enum.Enum):
     TRAIN = "train"
     BENCHMARK = "benchmark"
     DEMO = "demo"
+    HARD = "hard"
+
+
+def _added(default):
+    """A field that `config_to_json` writes only when it differs from `default`."""
+    return field(default=default, metadata={"omit_default": True})
 
 
 def parse_enum(cls: type[enum.Enum], value, what: str):
@@ -113,12 +122,35 @@ class WorldConfig:
     parked_car_prob: float = 0.45  # chance per parking slot
     furniture_per_100m: float = 4.0
     area_margin_m: float = 140.0  # world built this far around the ego route
+    # Road crown: the road surface is this much higher on its centre line than at the kerb
+    # (parabolic cross-section, like a drained road).
+    road_crown_m: float = _added(0.0)
+    # Short bumps: amplitude of an egg-crate height field (peak to trough twice this) of random
+    # wavelength within `bump_wavelength_m` on both axes, on roads and sidewalks alike.
+    bump_m: float = _added(0.0)
+    bump_wavelength_m: tuple[float, float] = _added((8.0, 14.0))
+    building_setback_m: tuple[float, float] = _added((0.5, 5.0))  # facade behind the sidewalk
+    tree_skip_prob: float = _added(0.35)  # chance a tree slot stays empty
+    tree_trunk_m: tuple[float, float] = _added((2.0, 3.5))  # trunk height
+    tree_crown_radius_m: tuple[float, float] = _added((1.5, 3.0))  # along the kerb
+    tree_crown_half_height_m: tuple[float, float] = _added((1.5, 3.0))
+    # The crown's centre sits this far out over the road from the trunk (0: above the trunk).
+    tree_overhang_m: float = _added(0.0)
 
     def __post_init__(self) -> None:
         if self.block_pitch_m < 4 * self.road_half_width_m:
             raise ConfigError("block_pitch_m must be at least 4x road_half_width_m")
         if not 0 <= self.max_slope <= 0.1:
             raise ConfigError(f"max_slope must be in [0, 0.1], got {self.max_slope}")
+        if not 0 <= self.road_crown_m <= 0.3 or not 0 <= self.bump_m <= 0.3:
+            raise ConfigError(f"road_crown_m and bump_m must be in [0, 0.3], got "
+                              f"{self.road_crown_m}, {self.bump_m}")
+        if not 2.0 <= self.bump_wavelength_m[0] <= self.bump_wavelength_m[1]:
+            raise ConfigError(f"bump_wavelength_m must be (lo, hi) with 2 <= lo <= hi, got "
+                              f"{self.bump_wavelength_m}")
+        if not 0 <= self.tree_overhang_m <= self.road_half_width_m:
+            raise ConfigError(f"tree_overhang_m must be in [0, road_half_width_m], got "
+                              f"{self.tree_overhang_m}")
 
 
 @dataclass(frozen=True)
@@ -135,6 +167,13 @@ class TrafficConfig:
     start_prob: float = 0.2  # chance a mover starts from standstill during the log
     min_speed_mps: float = 0.3
     max_speed_mps: float = 20.0
+    # Chance a mover of any class cruises at a speed drawn from `slow_speed_mps` instead.
+    slow_prob: float = _added(0.0)
+    slow_speed_mps: tuple[float, float] = _added((0.3, 1.5))
+    # Chance a sidewalk walker keeps to the back of the sidewalk, `wall_gap_m` (centre to the
+    # sidewalk's back edge, where facades start) from it.
+    wall_walk_prob: float = _added(0.0)
+    wall_gap_m: tuple[float, float] = _added((0.3, 0.6))
 
     def __post_init__(self) -> None:
         from readers.groundtruth import CLASSES
@@ -148,6 +187,9 @@ class TrafficConfig:
                 raise ConfigError(f"class weight of {name} must be >= 0, got {w}")
         if not 0 < self.min_speed_mps <= self.max_speed_mps:
             raise ConfigError("need 0 < min_speed_mps <= max_speed_mps")
+        if not 0 < self.slow_speed_mps[0] <= self.slow_speed_mps[1]:
+            raise ConfigError(f"slow_speed_mps must be (lo, hi) with 0 < lo <= hi, got "
+                              f"{self.slow_speed_mps}")
 
 
 @dataclass(frozen=True)
@@ -158,6 +200,7 @@ class EgoConfig:
     lateral_accel_mps2: float = 2.5
     stop_prob: float = 0.35  # chance of one full stop during the log
     turn_prob: float = 0.7  # chance per intersection of turning
+    moving_start_prob: float = _added(0.6)  # else it starts from standstill during the log
 
     def __post_init__(self) -> None:
         if not 0 < self.max_speed_mps <= 40:
@@ -197,6 +240,9 @@ class SimConfig:
     lidar_topic: str = "/lidar/points"
     lidar_frame: str = "lidar"
     start_time_ns: int = 1_700_000_000_000_000_000  # fixed, so logs are deterministic
+    # `/gt/points` carries `is_ground` (uint8, 1 = a return from the terrain: road, kerb face
+    # or sidewalk).
+    gt_ground_flag: bool = _added(False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -224,7 +270,8 @@ def _plain(obj):
     if isinstance(obj, enum.Enum):
         return obj.value
     if dataclasses.is_dataclass(obj):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not (f.metadata.get("omit_default") and getattr(obj, f.name) == f.default)}
     if isinstance(obj, (tuple, list)):
         return [_plain(v) for v in obj]
     return obj

@@ -27,7 +27,7 @@ def plan_ego(cfg: EgoConfig, world: WorldConfig, rng: np.random.Generator,
                        world)
     cruise = rng.uniform(0.65, 1.0) * cfg.max_speed_mps
     events: list[tuple[float, float]] = []
-    if rng.random() < 0.6:
+    if rng.random() < cfg.moving_start_prob:
         initial = cruise
     else:  # starts from standstill during the log
         initial = 0.0

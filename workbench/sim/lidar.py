@@ -89,6 +89,7 @@ class SweepPoints:
     velocity: np.ndarray  # (N, 3) float32 m/s over the ground, sensor axes at the stamp
     owner: np.ndarray  # (N,) int32 object index, -1 = static background
     world_from_sensor: np.ndarray  # (4, 4) at the stamp
+    ground: np.ndarray  # (N,) bool: a return from the terrain (road, kerb face, sidewalk)
 
 
 def _windows(p: Prims, half: np.ndarray, sensor_from_world: np.ndarray, pad_az, pad_el,
@@ -321,5 +322,5 @@ def _returns(scene, scan, rng, stamp, centre, origin, d, depth, winner, n_ground
         xyz=xyz.astype(np.float32), intensity=intensity.astype(np.float32),
         ring=(rays % B).astype(np.uint16),
         time_offset_ns=np.round(scan.fire_frac[col] * sensor.period_ns).astype(np.uint32),
-        velocity=velocity, owner=owner, world_from_sensor=stamp,
+        velocity=velocity, owner=owner, world_from_sensor=stamp, ground=wr < 0,
     )

@@ -8,7 +8,8 @@ Channels (ROS 2 encoding, the default):
 - `/tf` tf2_msgs/msg/TFMessage map -> base_link at `tf_rate_hz` over the log plus 0.5 s;
   `/tf_static` base_link -> lidar once, at the first log time.
 - `/gt/points`, `/gt/boxes`, `/gt/detections`: the documented ground-truth form
-  (`readers.groundtruth`), stamped with the sweep's header stamp; `/gt/points` always ROS 2.
+  (`readers.groundtruth`), stamped with the sweep's header stamp; `/gt/points` always ROS 2,
+  with `is_ground` (uint8, 1 = a return from the terrain) where `SimConfig.gt_ground_flag` is set.
 - Metadata `motion_workbench.sim`: seed, preset, sensor and the config as JSON.
 With `Encoding.FOXGLOVE`, `/lidar/points` is a foxglove.PointCloud (same fields, same bytes)
 and `/tf`, `/tf_static` are foxglove.FrameTransforms.
@@ -68,11 +69,16 @@ def _lidar_array(sp: SweepPoints) -> np.ndarray:
     return arr
 
 
-def _gt_array(sp: SweepPoints, class_of_owner: np.ndarray) -> np.ndarray:
-    arr = np.zeros(len(sp.xyz), point_gt_dtype())
+def _gt_array(sp: SweepPoints, class_of_owner: np.ndarray, ground_flag: bool) -> np.ndarray:
+    dtype = point_gt_dtype()
+    if ground_flag:
+        dtype = np.dtype(dtype.descr + [("is_ground", "u1")])
+    arr = np.zeros(len(sp.xyz), dtype)
     arr["vx"], arr["vy"], arr["vz"] = sp.velocity[:, 0], sp.velocity[:, 1], sp.velocity[:, 2]
     arr["instance_id"] = np.where(sp.owner >= 0, sp.owner + 1, -1)
     arr["class_id"] = class_of_owner[sp.owner + 1]
+    if ground_flag:
+        arr["is_ground"] = sp.ground
     return arr
 
 
@@ -180,7 +186,9 @@ def write_log(scene: Scene, path: str | Path, *, overwrite: bool = False,
             write_tf(end_ns)
             out.cloud(config.lidar_topic, stamp_ns, config.lidar_frame, _lidar_array(sp), end_ns)
             w.write_ros2(POINTS_TOPIC, _PC2, pointcloud2(stamp_ns, config.lidar_frame,
-                                                         _gt_array(sp, class_of_owner)), end_ns)
+                                                         _gt_array(sp, class_of_owner,
+                                                                   config.gt_ground_flag)),
+                       end_ns)
             w.write_json(BOXES_TOPIC, BOXES_SCHEMA_NAME, BOXES_SCHEMA,
                          boxes_to_json(stamp_ns, config.lidar_frame, boxes), stamp_ns)
             w.write_json(DETECTIONS_TOPIC, BOXES_SCHEMA_NAME, BOXES_SCHEMA,

@@ -87,6 +87,9 @@ def _plan(rng, cls: str, traffic: TrafficConfig, duration_s: float, s0: float = 
     lo, hi, acc, dec = _SPEED[cls]
     lo, hi = max(lo, traffic.min_speed_mps), min(hi, traffic.max_speed_mps)
     cruise = rng.uniform(lo, max(lo, hi))
+    # Drawn only where slow movers are asked for, so other traffic keeps its draws.
+    if traffic.slow_prob > 0 and rng.random() < traffic.slow_prob:
+        cruise = rng.uniform(*traffic.slow_speed_mps)
     events: list[tuple[float, float]] = []
     initial = cruise
     if rng.random() < traffic.start_prob:
@@ -102,18 +105,23 @@ def _plan(rng, cls: str, traffic: TrafficConfig, duration_s: float, s0: float = 
                      dec, 3.0, s0)
 
 
-def _walk_path(rng, cls: str, anchor: np.ndarray, road_axis: int, cfg: WorldConfig) -> Path:
-    """A sidewalk path beside the road through `anchor`, sometimes crossing it."""
+def _walk_path(rng, cls: str, anchor: np.ndarray, road_axis: int, cfg: WorldConfig,
+               traffic: TrafficConfig) -> Path:
+    """A sidewalk path beside the road through `anchor`, sometimes crossing it; with
+    `traffic.wall_walk_prob`, some keep to the back of the sidewalk, along the facades."""
     P, w = cfg.block_pitch_m, cfg.road_half_width_m
     along = np.eye(2)[road_axis] * rng.choice([-1.0, 1.0])
     across = np.eye(2)[1 - road_axis]
     centre = np.round(anchor[1 - road_axis] / P) * P
     side = rng.choice([-1.0, 1.0])
     lateral = w + rng.uniform(0.8, cfg.sidewalk_width_m - 0.5)
+    wanders = cls in ("dog", "animal", "odd")
+    if not wanders and traffic.wall_walk_prob > 0 and rng.random() < traffic.wall_walk_prob:
+        lateral = w + cfg.sidewalk_width_m - rng.uniform(*traffic.wall_gap_m)
     start = anchor * np.eye(2)[road_axis] + across * (centre + side * lateral)
     start = start + along * rng.uniform(-45, 15)
     corners = [start]
-    if cls in ("dog", "animal", "odd"):  # wander
+    if wanders:  # dogs, animals and odd shapes roam
         for _ in range(40):
             step = corners[-1] + along * rng.uniform(3, 7) + across * rng.normal(0, 0.8)
             if cls == "dog":  # stays on its sidewalk
@@ -171,7 +179,7 @@ def spawn_movers(rng: np.random.Generator, traffic: TrafficConfig, world: WorldC
                                duration_s * 20.0 + 60.0, 0.4, lane, world)
             s0 = 0.0
         else:
-            path = _walk_path(rng, cls, anchor, road_axis, world)
+            path = _walk_path(rng, cls, anchor, road_axis, world, traffic)
             s0 = 2.0
         classes.append(cls)
         shapes.append(shape)

@@ -1,5 +1,5 @@
 """Named presets: sensors (VLP-32C, HDL-64E, 128-beam Ouster-like) and scenes (train, benchmark,
-demo), plus the seed streams that keep the benchmark held out from training.
+demo, hard), plus the seed streams that keep the benchmark and hard logs held out from training.
 
 Beam tables follow the manufacturers' data sheets: the HDL-64E (KITTI's sensor) has an upper
 block of 32 lasers from +2.0 to -8.33 deg (~1/3 deg apart) and a lower block from -8.83 to
@@ -17,7 +17,7 @@ import numpy as np
 from readers.groundtruth import LABELLED_CLASSES
 from workbench.errors import ConfigError
 from workbench.sim.config import (
-    EgoConfig, Preset, SensorConfig, SimConfig, TrafficConfig, parse_enum,
+    EgoConfig, Preset, SensorConfig, SimConfig, TrafficConfig, WorldConfig, parse_enum,
 )
 
 __all__ = ["SensorPreset", "sensor_preset", "preset_config", "seed_sequence"]
@@ -59,7 +59,8 @@ def sensor_preset(name: str | SensorPreset, **overrides) -> SensorConfig:
 
 
 # Disjoint seed streams: benchmark seed 7 never reproduces the world of train seed 7.
-_STREAM_TAG = {Preset.TRAIN: 0x7A1, Preset.BENCHMARK: 0xBE9C, Preset.DEMO: 0xDE30}
+_STREAM_TAG = {Preset.TRAIN: 0x7A1, Preset.BENCHMARK: 0xBE9C, Preset.DEMO: 0xDE30,
+               Preset.HARD: 0x4A2D}
 
 
 def seed_sequence(preset: Preset, seed: int) -> np.random.SeedSequence:
@@ -72,6 +73,18 @@ def _unseen_weighted(traffic: TrafficConfig, factor: float) -> TrafficConfig:
     return dataclasses.replace(traffic, class_weights=weights)
 
 
+# The hard preset: the failure modes of real streets (docs/sim.md, "The hard preset").
+_HARD_WORLD = WorldConfig(
+    max_slope=0.06, kerb_height_m=0.2, road_crown_m=0.15, bump_m=0.08,
+    building_setback_m=(0.0, 0.5), parked_car_prob=0.8,
+    tree_spacing_m=8.0, tree_skip_prob=0.15, tree_trunk_m=(3.5, 4.5),
+    tree_crown_radius_m=(3.0, 4.5), tree_crown_half_height_m=(0.9, 1.4), tree_overhang_m=2.5,
+)
+_HARD_EGO = EgoConfig(max_speed_mps=25.0, accel_mps2=3.0, decel_mps2=4.0, lateral_accel_mps2=3.5,
+                      stop_prob=0.2, turn_prob=0.5, moving_start_prob=0.8)
+_HARD_TRAFFIC = TrafficConfig(n_movers=50, slow_prob=0.35, wall_walk_prob=0.5)
+
+
 def preset_config(preset: str | Preset, *, seed: int = 0, duration_s: float | None = None,
                   sensor: str | SensorPreset | SensorConfig | None = None,
                   **changes) -> SimConfig:
@@ -79,11 +92,14 @@ def preset_config(preset: str | Preset, *, seed: int = 0, duration_s: float | No
 
     train: 20 s, HDL-64E, the default traffic mix. benchmark: 20 s, HDL-64E, held-out seed
     stream, unseen classes weighted 3x. demo: 8 s, VLP-32C, a busy street with every class.
+    hard: 20 s, HDL-64E, held-out seed stream: a fast ego, slow movers, walkers along facades,
+    overhanging canopy, rough ground, and `is_ground` on `/gt/points`.
     `changes` replace top-level `SimConfig` fields (e.g. `encoding=Encoding.FOXGLOVE`).
     """
     which = parse_enum(Preset, preset, "preset")
     traffic = TrafficConfig()
     ego = EgoConfig()
+    world = WorldConfig()
     default_sensor: str | SensorPreset = SensorPreset.HDL64
     default_duration = 20.0
     if which is Preset.BENCHMARK:
@@ -92,6 +108,9 @@ def preset_config(preset: str | Preset, *, seed: int = 0, duration_s: float | No
         traffic = dataclasses.replace(_unseen_weighted(traffic, 2.0), n_movers=45)
         ego = dataclasses.replace(ego, max_speed_mps=11.0, stop_prob=0.0)
         default_sensor, default_duration = SensorPreset.VLP32C, 8.0
+    elif which is Preset.HARD:
+        world, traffic, ego = _HARD_WORLD, _HARD_TRAFFIC, _HARD_EGO
+        changes = {"gt_ground_flag": True, **changes}
     if isinstance(sensor, SensorConfig):
         sensor_cfg = sensor
     else:
@@ -100,7 +119,7 @@ def preset_config(preset: str | Preset, *, seed: int = 0, duration_s: float | No
         return SimConfig(
             preset=which, seed=seed,
             duration_s=default_duration if duration_s is None else float(duration_s),
-            sensor=sensor_cfg, traffic=traffic, ego=ego, **changes,
+            sensor=sensor_cfg, world=world, traffic=traffic, ego=ego, **changes,
         )
     except TypeError as e:
         raise ConfigError(f"bad simulator option: {e}") from None

@@ -8,10 +8,13 @@ in the parking strips; they are objects (instance ids, class `parked_car`, zero 
 
 The ground height is `base(x, y)` (a planar grade plus a long-wave undulation) on roads and
 `base + kerb` inside blocks. Its ray intersection is analytic per surface plus Newton steps.
+Rough ground (`WorldConfig.road_crown_m`, `bump_m`) adds a crowned road cross-section and short
+bumps to `base`; its rays are marched and bisected instead (`Ground.rough`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,10 +41,49 @@ class Ground:
     pitch_m: float
     road_half_m: float
     kerb_m: float
+    crown_m: float = 0.0  # road centre line above the kerb line (parabolic cross-section)
+    bump_m: float = 0.0  # amplitude of the short bumps
+    bump_wavenumber: tuple[float, float] = (1.0, 1.0)
+    bump_phase: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def rough(self) -> bool:
+        """Crowned or bumpy: rays are marched (`_intersect_rough`), not Newton-stepped."""
+        return self.crown_m > 0 or self.bump_m > 0
 
     def base(self, x, y):
         (gx, gy), (kx, ky), (px, py) = self.grade, self.wavenumber, self.phase
+        if self.rough:  # float32 trigonometry, as in `base_and_gradient` (see there)
+            ax, ay = (kx * x + px).astype(np.float32), (ky * y + py).astype(np.float32)
+            return gx * x + gy * y + self.amp_m * np.sin(ax) * np.sin(ay) + \
+                self._relief(x, y, gradient=False)[0]
         return gx * x + gy * y + self.amp_m * np.sin(kx * x + px) * np.sin(ky * y + py)
+
+    def _relief(self, x, y, gradient: bool = True):
+        """Crown plus bumps (height, d/dx, d/dy) at world (x, y); no gradient unless asked.
+
+        Crown: c (1 - (d / w)^2) on roads, d the distance to the nearest road's centre line, so
+        it is 0 at the kerb line and inside blocks; a ridge runs along a junction's diagonals.
+        """
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        P, w, c = self.pitch_m, self.road_half_m, self.crown_m
+        lx, ly = x - np.floor(x / P + 0.5) * P, y - np.floor(y / P + 0.5) * P
+        x_nearer = np.abs(lx) < np.abs(ly)  # nearest centre line is a road along y (x = iP)
+        d = np.where(x_nearer, lx, ly)
+        on = np.abs(d) < w
+        h = np.where(on, c - (c / (w * w)) * d * d, 0.0)
+        gx = gy = None
+        if gradient:
+            slope = np.where(on, -2.0 * c * d / (w * w), 0.0)
+            gx, gy = np.where(x_nearer, slope, 0.0), np.where(x_nearer, 0.0, slope)
+        if self.bump_m > 0:
+            (kx, ky), (px, py), b = self.bump_wavenumber, self.bump_phase, self.bump_m
+            ax, ay = (kx * x + px).astype(np.float32), (ky * y + py).astype(np.float32)
+            sx, sy = np.sin(ax), np.sin(ay)
+            h = h + b * sx * sy
+            if gradient:
+                gx, gy = gx + b * kx * np.cos(ax) * sy, gy + b * ky * sx * np.cos(ay)
+        return h, gx, gy
 
     def base_and_gradient(self, x, y):
         """Height and its gradient (gx, gy) at once, sharing the trigonometry."""
@@ -50,8 +92,12 @@ class Ground:
         # surface by < 1 um.
         ax, ay = (kx * x + px).astype(np.float32), (ky * y + py).astype(np.float32)
         sx, sy, cx, cy = np.sin(ax), np.sin(ay), np.cos(ax), np.cos(ay)
-        return (gx * x + gy * y + self.amp_m * sx * sy, gx + self.amp_m * kx * cx * sy,
-                gy + self.amp_m * ky * sx * cy)
+        h, hx, hy = (gx * x + gy * y + self.amp_m * sx * sy, gx + self.amp_m * kx * cx * sy,
+                     gy + self.amp_m * ky * sx * cy)
+        if self.rough:
+            rh, rx, ry = self._relief(x, y)
+            h, hx, hy = h + rh, hx + rx, hy + ry
+        return h, hx, hy
 
     def gradient(self, x, y):
         return self.base_and_gradient(x, y)[1:]
@@ -72,6 +118,8 @@ class Ground:
         `offset` (3,) from the world (e.g. centred at the sensor, for float32 precision).
         Misses (rays that do not descend onto the ground within ~`max_range_m`) get inf.
         """
+        if self.rough:
+            return self._intersect_rough(o, d, offset, max_range_m)
         ox, oy, oz = o
         dx, dy, dz = d
         cx, cy, cz = (float(v) for v in offset)
@@ -129,6 +177,82 @@ class Ground:
         ny = np.where(kerb, np.where(face_x, 0.0, -np.sign(dy)), -gy * inv)
         nz = np.where(kerb, 0.0, inv)
         return t, (nx, ny, nz), surface
+
+    def _intersect_rough(self, o: tuple, d: tuple, offset: np.ndarray, max_range_m: float,
+                         step_m: float = 1.0, halvings: int = 10, chunk: int = 8192):
+        """`intersect` for rough ground: the first crossing of the surface along each ray.
+
+        Each ray is sampled every <= `step_m` between the ranges where it enters and leaves the
+        band that holds the whole surface (the mean plane +- every relief term); the first
+        bracket that goes under the surface is bisected `halvings` times and finished by one
+        secant step. A crossing where the surface height jumps by the kerb is the kerb face.
+        Shadows behind bump crests follow; a crest that a grazing ray clips for less than a
+        step is missed (that ray returns from behind it, still on the surface).
+        """
+        cx, cy, cz = (float(v) for v in offset)
+        ox, oy, oz = (np.asarray(a, np.float64) for a in o)
+        dx, dy, dz = (np.asarray(a, np.float64) for a in d)
+        gx0, gy0 = self.grade
+        band = self.amp_m + self.bump_m
+        hi, lo = band + self.crown_m + self.kerb_m, -band
+        q0 = oz + cz - gx0 * (ox + cx) - gy0 * (oy + cy)  # ray height over the mean plane at t=0
+        fp0 = dz - gx0 * dx - gy0 * dy
+        n = len(dx)
+        t = np.full(n, np.inf, np.float32)
+        nx, ny, nz = np.zeros(n, np.float32), np.zeros(n, np.float32), np.ones(n, np.float32)
+        surface = np.zeros(n, np.int8)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_enter = np.maximum((hi - q0) / fp0, 0.0)
+            t_leave = np.minimum((lo - q0) / fp0, 1.02 * max_range_m)
+        idx = np.flatnonzero((fp0 < -1e-4) & (t_enter < t_leave))
+        for start in range(0, len(idx), chunk):
+            k = idx[start:start + chunk]
+            rx, ry, rz = ox[k] + cx, oy[k] + cy, oz[k] + cz
+            ux, uy, uz = dx[k], dy[k], dz[k]
+            t0, span = t_enter[k], t_leave[k] - t_enter[k]
+            ns = np.ceil(span / step_m).astype(np.int64) + 1  # samples per ray, both ends in
+            row = np.repeat(np.arange(len(k)), ns)
+            j = np.arange(int(ns.sum())) - np.repeat(np.cumsum(ns) - ns, ns)
+            ts = t0[row] + span[row] * (j / (ns[row] - 1))
+            under = np.flatnonzero(self._below(rx, ry, rz, ux, uy, uz, row, ts) <= 0)
+            rows, at = np.unique(row[under], return_index=True)  # first sample under, per ray
+            first = under[at]
+            k = k[rows]
+            a, b = ts[first - 1], ts[first]  # sample 0 is above the band: first >= 1
+            rx, ry, rz, ux, uy, uz = (v[rows] for v in (rx, ry, rz, ux, uy, uz))
+            every = np.arange(len(k))
+
+            def below(tt):
+                return self._below(rx, ry, rz, ux, uy, uz, every, tt)
+
+            for _ in range(halvings):
+                m = 0.5 * (a + b)
+                go_under = below(m) <= 0
+                a, b = np.where(go_under, a, m), np.where(go_under, m, b)
+            fa, fb = below(a), below(b)
+            kerb = (fa - fb) > 0.5 * self.kerb_m
+            with np.errstate(divide="ignore", invalid="ignore"):
+                secant = a + (b - a) * fa / (fa - fb)
+            tk = np.where(kerb | ~np.isfinite(secant), b, np.clip(secant, a, b))
+            px, py = rx + tk * ux, ry + tk * uy
+            walk = ~kerb & self.in_block(px, py)
+            _, gx, gy = self.base_and_gradient(px, py)
+            inv = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)
+            P, w = self.pitch_m, self.road_half_m
+            fx, fy = px - np.floor(px / P) * P, py - np.floor(py / P) * P
+            face_x = (np.minimum(np.abs(fx - w), np.abs(fx - (P - w))) <
+                      np.minimum(np.abs(fy - w), np.abs(fy - (P - w))))
+            t[k] = tk
+            nx[k] = np.where(kerb, np.where(face_x, -np.sign(ux), 0.0), -gx * inv)
+            ny[k] = np.where(kerb, np.where(face_x, 0.0, -np.sign(uy)), -gy * inv)
+            nz[k] = np.where(kerb, 0.0, inv)
+            surface[k] = np.where(kerb, KERB, np.where(walk, SIDEWALK, ROAD))
+        return t, (nx, ny, nz), surface
+
+    def _below(self, rx, ry, rz, ux, uy, uz, row, tt):
+        """Height of rays `row` over the surface at ranges `tt` (both (S,)); rays o + t u."""
+        return rz[row] + tt * uz[row] - self.height(rx[row] + tt * ux[row],
+                                                    ry[row] + tt * uy[row])
 
     def marking(self, x, y):
         """True on painted lines: a centre line and dashed lane dividers, not in junctions."""
@@ -228,7 +352,7 @@ def _frontage(rng, cfg: WorldConfig, ground: Ground, o, a, length, rows, objects
     while u < length - 8:  # building frontage
         slot = rng.uniform(10, 35)
         slot = min(slot, length - u)
-        depth, setback = rng.uniform(8, 25), rng.uniform(0.5, 5)
+        depth, setback = rng.uniform(8, 25), rng.uniform(*cfg.building_setback_m)
         r = rng.random()
         if r < cfg.building_prob:
             height = rng.uniform(4, 12) if rng.random() < 0.6 else rng.uniform(12, 35)
@@ -242,15 +366,18 @@ def _frontage(rng, cfg: WorldConfig, ground: Ground, o, a, length, rows, objects
                 yaw, rng.uniform(0.3, 0.5), porous=True)  # hedge
         u += slot + rng.uniform(1, 8)
     for u in np.arange(6.0, length - 6.0, cfg.tree_spacing_m):  # street trees
-        if rng.random() < 0.35:
+        if rng.random() < cfg.tree_skip_prob:
             continue
         u = u + rng.uniform(-2, 2)
-        trunk = rng.uniform(2.0, 3.5)
+        trunk = rng.uniform(*cfg.tree_trunk_m)
         r = rng.uniform(0.12, 0.25)
         add(CYLINDER, u, 1.5, -0.1, r, r, (trunk + 0.1) / 2, 0.0, 0.3)
-        ch, cw = rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0)
-        add(ELLIPSOID, u, 1.5, trunk - 0.3 * ch, cw, cw * rng.uniform(0.8, 1.0), ch, yaw,
-            rng.uniform(0.3, 0.5), porous=True)
+        ch, cw = rng.uniform(*cfg.tree_crown_half_height_m), rng.uniform(*cfg.tree_crown_radius_m)
+        # The crown hangs out over the road (negative w) but keeps the trunk's height.
+        x, y, _ = at(u, 1.5 - cfg.tree_overhang_m)
+        zt = at(u, 1.5)[2]
+        rows.append((ELLIPSOID, x, y, zt + trunk - 0.3 * ch + ch, cw,
+                     cw * rng.uniform(0.8, 1.0), ch, yaw, rng.uniform(0.3, 0.5), -1, True))
     for u in np.arange(5.0, length - 3.0, cfg.pole_spacing_m):  # street lights
         h = rng.uniform(6, 9)
         add(CYLINDER, u, 0.5, -0.1, 0.1, 0.1, (h + 0.1) / 2, 0.0, 0.5)
@@ -291,7 +418,14 @@ def build_world(cfg: WorldConfig, rng: np.random.Generator, route_xy: np.ndarray
         wavenumber=tuple(float(v) for v in 2 * np.pi / rng.uniform(150, 300, 2)),
         phase=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 2)), pitch_m=cfg.block_pitch_m,
         road_half_m=cfg.road_half_width_m, kerb_m=cfg.kerb_height_m,
+        crown_m=float(cfg.road_crown_m), bump_m=float(cfg.bump_m),
     )
+    if cfg.bump_m > 0:  # drawn only for bumpy worlds, so other worlds keep their draws
+        ground = dataclasses.replace(
+            ground,
+            bump_wavenumber=tuple(float(v) for v in 2 * np.pi / rng.uniform(
+                *cfg.bump_wavelength_m, 2)),
+            bump_phase=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 2)))
     P, w, m = cfg.block_pitch_m, cfg.road_half_width_m, cfg.area_margin_m
     lo = np.floor((route_xy.min(axis=0) - m) / P).astype(int)
     hi = np.floor((route_xy.max(axis=0) + m) / P).astype(int)
