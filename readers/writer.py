@@ -20,6 +20,7 @@ import contextlib
 import enum
 import json
 import os
+import socket
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ from readers._mcap_write import CODECS, ChunkedMcapWriter, nbytes
 from readers.ros2_msgdefs import msgdef
 from workbench.errors import ConfigError, OutputExistsError, OutputWriteError, WorkbenchError
 
-__all__ = ["Compression", "LogWriter", "atomic_path"]
+__all__ = ["Compression", "LogWriter", "atomic_path", "remove_stale_temps"]
 
 _WRITEBACK_BYTES = 32 * 1024 * 1024
 
@@ -55,7 +56,9 @@ class atomic_path:
     """Context manager yielding a temp path beside `final`; renamed onto `final` on success.
 
     Refuses to replace an existing `final` unless `overwrite`, and never replaces any of
-    `protect` (the inputs).
+    `protect` (the inputs). The temp file is `.<final name>.<host>-<pid>.<random>.tmp`: the
+    owner is in the name, so the temp files of a run that was killed (SIGKILL, power cut) are
+    recognised and removed by the next run of the same output (`remove_stale_temps`).
     """
 
     def __init__(self, final: str | os.PathLike, *, overwrite: bool = False, protect=()) -> None:
@@ -76,9 +79,9 @@ class atomic_path:
         self.tmp: Path | None = None
 
     def __enter__(self) -> Path:
-        fd, name = tempfile.mkstemp(
-            prefix=f".{self.final.name}.", suffix=".tmp", dir=self.final.parent or "."
-        )
+        remove_stale_temps(self.final)
+        fd, name = tempfile.mkstemp(prefix=f"{_temp_prefix(self.final)}{_owner()}.",
+                                    suffix=".tmp", dir=self.final.parent or ".")
         os.close(fd)
         umask = os.umask(0)
         os.umask(umask)
@@ -123,6 +126,56 @@ class atomic_path:
             os.replace(self.tmp, self.final)
             return
         self.tmp.unlink()
+
+
+def _owner() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"  # at each call: forked workers differ
+
+
+def _temp_prefix(final: Path) -> str:
+    return f".{final.name}."
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_stale_temps(final: str | os.PathLike) -> list[Path]:
+    """Remove the temp files that a killed run of `final` left beside it; returns them.
+
+    Only names of `atomic_path`'s own pattern for this very output, made on this host by a
+    process that no longer exists. A live owner's file (another run writing the same output
+    right now), another host's (a shared filesystem: its pids mean nothing here) and any other
+    file are left alone."""
+    final = Path(final)
+    parent = final.parent if str(final.parent) else Path(".")
+    prefix, host = _temp_prefix(final), socket.gethostname()
+    removed = []
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return removed
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith(".tmp")):
+            continue
+        owner, dot, _ = name[len(prefix):-len(".tmp")].rpartition(".")
+        owner_host, dash, pid = owner.rpartition("-")
+        if not (dot and dash and owner_host == host and pid.isdigit()):
+            continue
+        if int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        try:
+            os.unlink(parent / name)
+        except FileNotFoundError:  # another run of this output removed it first
+            continue
+        removed.append(parent / name)
+    return removed
 
 
 def write_error(final: Path, e: OSError) -> OutputWriteError:
