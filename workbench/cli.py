@@ -319,7 +319,7 @@ def average_weights_cmd(
 @app.command("simulate")
 def simulate_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),
-    preset: str = typer.Option("demo", "--preset", help="demo | train | benchmark."),
+    preset: str = typer.Option("demo", "--preset", help="demo | train | benchmark | hard."),
     seed: int = typer.Option(0, "--seed", help="World/traffic seed (benchmark seeds are held out)."),
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="Log length (s)."),
     sensor: Optional[str] = typer.Option(None, "--sensor", help="hdl64 | vlp32c | os128."),

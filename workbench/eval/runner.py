@@ -36,7 +36,7 @@ from workbench.eval.baselines import EvalFrame, Method, PointGT
 from workbench.eval.metrics import FlowStats, MetricsConfig, estimate_road, point_flow, region_mask
 from workbench.eval.objects import ObjectMetricsConfig, ObjectStats, SweepObjects, TruthBox
 
-__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods", "simulate_benchmark",
+__all__ = ["EvalConfig", "EvalResult", "LogReport", "MethodResult", "ModelMethod", "build_methods", "simulate_benchmark", "simulate_preset",
            "evaluate", "gt_from_boxes"]
 
 
@@ -426,5 +426,31 @@ def simulate_benchmark(folder: str | os.PathLike, count: int, *, duration_s: flo
         path = folder / f"benchmark-{seed:03d}{tag}.mcap"
         if not path.is_file():
             simulate_log(preset_config("benchmark", seed=seed, duration_s=duration_s), path)
+        paths.append(path)
+    return paths
+
+
+def simulate_preset(folder: str | os.PathLike, preset: str, count: int, *,
+                    duration_s: float | None = None, first_seed: int = 0) -> list[Path]:
+    """`count` logs of the simulator preset `preset` in `folder`, seeds `first_seed`...,
+    named `<preset>-<seed>.mcap`; a log already there is reused.
+
+    `simulate_preset(folder, "hard", 8)` gives validation logs of the hard preset (fast ego, slow
+    movers, walkers along facades, canopy, rough ground; its own seed stream, so never a train
+    or benchmark world) to choose thresholds on."""
+    from workbench.sim import preset_config, simulate_log
+    from workbench.sim.config import Preset, parse_enum
+
+    which = parse_enum(Preset, preset, "preset")
+    if count < 1:
+        raise InputError(f"simulate_preset needs at least one log, got {count}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tag = "" if duration_s is None else f"-{duration_s:g}s"
+    paths = []
+    for seed in range(first_seed, first_seed + count):
+        path = folder / f"{which.value}-{seed:03d}{tag}.mcap"
+        if not path.is_file():
+            simulate_log(preset_config(which, seed=seed, duration_s=duration_s), path)
         paths.append(path)
     return paths
