@@ -181,6 +181,7 @@ def annotate_log(
                        overwrite=overwrite, protect=(input_path,),
                        separate_large_bytes=_LARGE_MESSAGE_BYTES,
                        background=config.pipelined)  # compression beside the writer thread
+    _check_window(config, source)
 
     model, weights_path, sha = _load_model(weights, config.device, model)
     if config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
@@ -232,6 +233,8 @@ def annotate_log(
                 behind.close()
             finally:
                 copier.close()  # after the writer thread's last job
+            if summary.sweeps == 0 and (config.start_s is not None or config.end_s is not None):
+                raise ConfigError(_empty_window(config, source))  # and no output is left
             problems = len(source.health.problems)
             for att in source.iter_attachments():
                 w.add_attachment(att.name, att.media_type, att.data, att.log_time, att.create_time)
@@ -266,6 +269,27 @@ def annotate_log(
     summary.rrd = str(rrd_path) if rrd_path is not None else None
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _empty_window(config: AnnotateConfig, source: McapSource) -> str:
+    end = "the end" if config.end_s is None else f"{config.end_s:g} s"
+    if source.start_ns is None or source.end_ns is None:
+        span = "the log has no messages"
+    else:
+        span = f"the log spans 0 to {(source.end_ns - source.start_ns) / 1e9:.3f} s"
+    return (f"no LiDAR sweep from {config.start_s or 0:g} s to {end} (--start/--end, seconds "
+            f"after the log's first message): {span}")
+
+
+def _check_window(config: AnnotateConfig, source: McapSource) -> None:
+    """A --start/--end window that misses the log entirely is refused before any work; one that
+    overlaps it but holds no sweep is found by the pass (`_empty_window` there too)."""
+    if source.start_ns is None or source.end_ns is None:
+        return
+    duration_ns = source.end_ns - source.start_ns
+    if ((config.start_s is not None and round(config.start_s * 1e9) > duration_ns)
+            or (config.end_s is not None and config.end_s <= 0)):
+        raise ConfigError(_empty_window(config, source))
 
 
 def _close_recorder(recorder, ok: bool, output_path: Path) -> None:
