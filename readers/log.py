@@ -314,10 +314,11 @@ class Log:
             self.skipped._add("missing_pose", reason)
             return None
         if self._untwist and not untwisted and self._index == 0:
-            warnings.warn(f"{channel.topic}: untwist asked but the cloud has no per-point time "
-                          f"field; sweeps are left as measured (as they should be where the "
-                          f"source compensated them already, e.g. Argoverse 2 imports)",
-                          stacklevel=3)
+            why = ("its clouds have no per-point time field" if TIME_FIELD not in cloud.fields
+                   else "there are no poses to untwist them with")
+            warnings.warn(f"{channel.topic}: sweeps are used as measured, not de-skewed "
+                          f"(untwisted): {why}; right for clouds the source compensated "
+                          f"already (e.g. Argoverse 2 imports)", stacklevel=3)
         if self._last_t is not None and t <= self._last_t:
             counts = self.health.time_backwards
             counts[channel.topic] = counts.get(channel.topic, 0) + 1

@@ -51,6 +51,12 @@ def _plural(n: int, noun: str) -> str:
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
+def _sweeps_points(s) -> str:
+    """An import's size: its sweeps, their points, and the time from the first to the last."""
+    span = f" over {s.duration_s:.2f} s" if s.sweeps > 1 else ""
+    return f"{_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')}{span}"
+
+
 def _print_version(value: bool) -> None:
     if value:
         typer.echo(__version__)
@@ -550,8 +556,7 @@ def import_kitti_cmd(
     from workbench.importers import import_kitti
 
     s = import_kitti(dataset_dir, out, sequence=sequence, overwrite=force)
-    typer.echo(f"wrote {s.path}: {_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')} over "
-               f"{s.duration_s:.2f} s")
+    typer.echo(f"wrote {s.path}: {_sweeps_points(s)}")
 
 
 @import_app.command("av2")
@@ -571,8 +576,8 @@ def import_av2_cmd(
     from workbench.importers import import_av2
 
     s = import_av2(log_dir, out, overwrite=force)
-    typer.echo(f"wrote {s.path}: {_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')} over "
-               f"{s.duration_s:.2f} s, ground truth for {_plural(s.notes['gt_sweeps'], 'sweep')}")
+    typer.echo(f"wrote {s.path}: {_sweeps_points(s)}, ground truth for "
+               f"{_plural(s.notes['gt_sweeps'], 'sweep')}")
 
 
 # typer vendors click in newer releases: its usage errors are whatever typer.BadParameter is.

@@ -29,6 +29,7 @@ from readers.bags import open_source
 from readers.decoders import DECODERS, find_decoder
 from readers.discovery import ChannelInfo, find_candidates
 from readers.mcap_io import LogHealth, McapSource
+from readers.sweep import TIME_FIELD
 from workbench.errors import DecodeError
 
 __all__ = ["LidarStats", "LogInfo", "SchemaInfo", "info_to_json", "log_info", "render"]
@@ -171,6 +172,16 @@ def _size(n: int) -> str:
     raise AssertionError
 
 
+def _per_point_time(fields: tuple[str, ...]) -> str:
+    """The time field the readers untwist with (decoded under `TIME_FIELD` whatever its name in
+    the log), or none: then any other column, an `offset_ns` say, is plain data."""
+    if TIME_FIELD in fields:
+        return f"{TIME_FIELD}: sweeps are untwisted (de-skewed) with it"
+    plain = [f for f in fields if f not in ("x", "y", "z", "intensity")]
+    return ("none: sweeps are used as measured"
+            + (f" ({', '.join(plain)}: plain columns)" if plain else ""))
+
+
 def render(info: LogInfo, console=None) -> None:
     """Print `info` as rich tables on `console` (stdout by default)."""
     from rich.console import Console
@@ -206,6 +217,7 @@ def render(info: LogInfo, console=None) -> None:
         table.add_row("points/sweep", f"min {s.points_min}, mean {s.points_mean:.0f}, "
                                       f"max {s.points_max}")
         table.add_row("fields", ", ".join(s.fields))
+        table.add_row("per-point time", _per_point_time(s.fields))
         table.add_row("sampled", f"first {s.sampled} sweeps"
                       + (f" (stopped: {s.error})" if s.error else ""))
         console.print(table)

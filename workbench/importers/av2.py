@@ -272,7 +272,8 @@ def import_av2(log_dir: str | os.PathLike, out: str | os.PathLike, *,
     return ImportSummary(
         path=Path(out), dataset="argoverse2", sweeps=len(lidar), points=n_points,
         pose_messages=len(pose_ts), start_ns=int(min(pose_ts[0], sweep_ts[0])),
-        end_ns=int(max(pose_ts[-1], sweep_ts[-1])),
+        end_ns=int(max(pose_ts[-1], sweep_ts[-1])), first_sweep_ns=int(sweep_ts[0]),
+        last_sweep_ns=int(sweep_ts[-1]),
         topics=(LIDAR_TOPIC, TF_TOPIC) + ((TF_STATIC_TOPIC,) if extrinsics else ())
         + ((POINTS_TOPIC, BOXES_TOPIC) if n_gt else ()),
         notes={"log_id": log_dir.name, "gt_sweeps": n_gt, "tracks": len(uuids),

@@ -156,6 +156,7 @@ def import_kitti(
     return ImportSummary(
         path=Path(out), dataset="kitti-odometry", sweeps=len(bins), points=n_points,
         pose_messages=len(bins), start_ns=int(t_ns[0]), end_ns=int(t_ns[-1]),
+        first_sweep_ns=int(t_ns[0]), last_sweep_ns=int(t_ns[-1]),
         topics=(LIDAR_TOPIC, TF_TOPIC, TF_STATIC_TOPIC),
         notes={"sequence": sequence, "epoch_ns": epoch_ns},
     )
