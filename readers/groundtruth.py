@@ -11,7 +11,8 @@ Channels (defaults):
   name; `point_gt_dtype()` is the required part): `is_valid` (0 = flow unknown, e.g. a tracked
   box with no box at the next timestamp; its vx, vy, vz are NaN) and `is_ground` (1 = within
   0.3 m of, or below, the map's ground height; eval's "without road" metric drops these).
-  `workbench import av2` writes both (`is_ground` when the log has a map).
+  `workbench import av2` writes both (`is_ground` when the log has a map); the simulator's
+  `hard` preset writes `is_ground` (1 = a return from the terrain surface).
 Boxes are in the sensor frame of the sweep (`frame_id`) at the sweep time; `center` is the box
 centre, `size` is (length, width, height) in m, `yaw` in rad about z, `velocity` (vx, vy, vz)
 m/s over the ground in sensor axes (null = unknown: detections, or a track seen only once).
