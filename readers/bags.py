@@ -79,6 +79,9 @@ def input_kind(path: str | os.PathLike) -> tuple[BagKind, Path]:
         if path.suffix != ".db3":
             raise NotMcapError(f"{path} is an SQLite file; a rosbag2 sqlite3 storage file must "
                                f"be named *.db3")
+        folder = path.parent  # the bag's folder, when this is its one file: QoS, compression
+        if (folder / "metadata.yaml").is_file() and list(folder.glob("*.db3")) == [path]:
+            return BagKind.ROSBAG2, folder
         return BagKind.ROSBAG2, path
     if head.startswith(_MCAP_MAGIC[:len(head)]) or path.suffix not in (".bag", ".db3"):
         return BagKind.MCAP, path  # McapSource checks the magic and says what it found

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Callable
 
 from readers import MissingPose, Sweep, open_log
+from readers.bags import open_source
 from readers.mcap_io import McapSource
 from readers.writer import Compression, LogWriter
 from workbench import __version__
@@ -171,7 +172,9 @@ def annotate_log(
         raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
     threads = _TorchThreads(config.torch_threads)
     placement = ThreadPlacement(config.torch_threads if config.pipelined else None)
-    source = McapSource(input_path)  # not MCAP, missing: fail before loading the model
+    # Not a log, missing: fail before loading the model. A bag becomes a temporary MCAP beside
+    # the output (`readers.bags`), removed by `source.close()` below or when `source` is dropped.
+    source = open_source(input_path, temp_dir=output_path.parent)
     compression = config.compression or _input_compression(source)
     # Checks the output path and the compression level; the file is opened by `with` below.
     writer = LogWriter(output_path, compression=compression, chunk_size=config.chunk_size_bytes,
@@ -252,11 +255,13 @@ def annotate_log(
                 "lidar_topic": log.lidar_topic,
                 "pose_source": log.pose_source.describe(),
                 "input": input_path.name,
+                **_output_encoding_note(source, config.encoding),
             })
             summary.copied_messages = copier.messages
             lost_records = len(source.health.problems) > problems  # attachments/metadata
         ok = True
     finally:
+        source.close()
         if recorder is not None:
             _close_recorder(recorder, ok, output_path)
     summary.tracks = len(after.track_ids)
@@ -325,6 +330,22 @@ class _TorchThreads:
 
         if self._before is not None:
             torch.set_num_threads(self._before)
+
+
+def _output_encoding_note(source: McapSource, encoding: Encoding) -> dict:
+    """For a ROS 1 input, why the motion channels are not ROS 1 (metadata key
+    `output_encoding_note`); nothing for other inputs."""
+    if not any(ch.message_encoding == "ros1" for ch in source.channels.values()):
+        return {}
+    why = ("no ROS 1 encoding is written: ROS 1 has no message for a float grid, and one MCAP may "
+           "mix encodings")
+    if encoding is Encoding.FOXGLOVE:
+        what = ("the input is ROS 1 (ros1); the motion channels are foxglove protobuf "
+                "(--encoding foxglove), which Foxglove and rerun read without plugins")
+    else:
+        what = ("the input is ROS 1 (ros1); the motion channels are ROS 2 (cdr, --encoding ros2), "
+                "which ROS 1 tools cannot replay")
+    return {"output_encoding_note": f"{what}; {why}"}
 
 
 def _config_json(config: AnnotateConfig) -> dict:

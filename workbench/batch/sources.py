@@ -1,4 +1,6 @@
-"""Batch inputs: files, folders (recursive *.mcap), globs, URI list files and s3:// prefixes.
+"""Batch inputs: files, folders (recursive *.mcap, *.bag, *.db3), globs, URI list files and
+s3:// prefixes (*.mcap). A folder's ROS 1 bags and rosbag2 sqlite3 files are logs of their own
+(`readers.bags`; a rosbag2 folder of one .db3 is read with its metadata.yaml).
 
 A URI is an absolute local path or `s3://bucket/key`. S3 goes through fsspec + s3fs (the
 `fleet` extra), imported only when an s3:// URI shows up; the endpoint and credentials come
@@ -24,6 +26,7 @@ __all__ = ["LogRef", "resolve_sources", "is_s3", "s3_filesystem", "stamp_of", "s
            "local_copy", "download", "LIST_SUFFIXES"]
 
 LIST_SUFFIXES = (".txt", ".list", ".lst", ".uris")  # a file with these names lists URIs
+LOG_SUFFIXES = (".mcap", ".bag", ".db3")  # the logs found in a folder
 _BLOCK = 8 << 20
 
 
@@ -131,7 +134,8 @@ def _expand_local(src: str, exclude: str | None, origin: str) -> list[LogRef]:
         return out
     p = os.path.abspath(src)
     if os.path.isdir(p):
-        hits = sorted(_glob.glob(os.path.join(p, "**", "*.mcap"), recursive=True))
+        hits = sorted(h for suffix in LOG_SUFFIXES
+                      for h in _glob.glob(os.path.join(p, "**", "*" + suffix), recursive=True))
         return [LogRef(h, _local_stamp(h)) for h in hits  # a folder named *.mcap is not a log
                 if os.path.isfile(h) and _visible(h, p) and not _under(h, exclude)]
     if os.path.isfile(p):

@@ -30,6 +30,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from readers.bags import open_source
 from readers.groundtruth import BOXES_TOPIC, CLASSES, POINTS_TOPIC, boxes_from_json
 from workbench.errors import DecodeError, InputError, SourceNotFoundError
 from workbench.eval.baselines import EvalFrame, Method, PointGT
@@ -170,7 +171,8 @@ class _GtStream:
     def __init__(self, path: Path, config: EvalConfig) -> None:
         from readers.mcap_io import McapSource
 
-        source = McapSource(path)
+        source = path if isinstance(path, McapSource) else McapSource(path)
+        path = source.input_path
         topics = {c.topic for c in source.channels.values()}
         self.kind = "points"
         self._boxes: dict[int, list] = {}
@@ -303,10 +305,11 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
     period = config.metrics.period_s
     for log_path in logs:
         log_path = Path(log_path)
-        if not log_path.is_file():
+        if not log_path.exists():
             raise SourceNotFoundError(f"log {log_path} does not exist")
         report = LogReport(str(log_path))
-        gt_stream = _GtStream(log_path, config)
+        source = open_source(log_path)  # a bag is converted once, for both reads below
+        gt_stream = _GtStream(source, config)
         report.gt_source = gt_stream.kind
         report.boxes = gt_stream.has_boxes and config.objects is not None
         for name in publishers:
@@ -317,7 +320,7 @@ def evaluate(logs: Sequence[str | os.PathLike], methods: Sequence[Method],
         for m in methods:
             m.reset()
         previous = None
-        log = open_log(log_path, lidar_topic=config.lidar_topic, untwist=config.untwist)
+        log = open_log(source, lidar_topic=config.lidar_topic, untwist=config.untwist)
         for sweep in log.sweeps():
             if config.max_sweeps is not None and report.sweeps >= config.max_sweeps:
                 break
