@@ -16,7 +16,8 @@ from readers.sweep import Sweep
 from readers.transforms import from_xyz_yaw
 from viz import Recorder, VizConfig
 from viz.bev import bev_image, bev_pixels, bev_vectors, ground_texture
-from viz.colors import STATIC_POINT_RGB, hsv_wheel, point_rgb, velocity_rgb, velocity_rgba
+from viz.colors import (EMPTY_CELL_RGB, STATIC_CELL_RGB, STATIC_POINT_RGB, bev_rgb, hsv_wheel,
+                        point_rgb, velocity_rgb, velocity_rgba)
 from workbench.errors import DecodeError, InputError, MissingDependencyError, OutputExistsError
 from workbench.frame import MotionFrame, MotionObject
 from workbench.grid import GridConfig, cell_centers, metric_to_cell
@@ -199,6 +200,8 @@ def test_recording_has_the_documented_entities_and_types(tmp_path):
         "/world/ego_path": "rerun.components.LineStrip3D",
         "/bev/velocity": "rerun.components.ImageBuffer",
         "/bev/velocity/objects": "rerun.components.LineStrip2D",
+        "/bev/velocity/labels": "rerun.components.Position2D",
+        "/world/ego/lidar/object_labels": "rerun.components.Position3D",
         "/bev/dynamic": "rerun.components.ImageBuffer",
         "/plots/moving_objects": "rerun.components.Scalar",
         "/plots/mean_speed": "rerun.components.Scalar",
@@ -251,17 +254,112 @@ def test_point_colours_moving_vs_static(tmp_path):
     assert rgba_of(colors[20])[:3] == STATIC_POINT_RGB
 
 
-def test_bev_image_shape_and_moving_cell(tmp_path):
-    """bev/velocity is a (W, H) RGB image, white but for the mover's cell where it is red."""
-    record(tmp_path / "a.rrd", config=VizConfig(max_speed_mps=5.0))
+def _pair_with_a_pole_and_road(index: int = 0) -> tuple[Sweep, MotionFrame]:
+    """make_pair's frame over a sweep of road returns (z = -1.7 m) everywhere in x, y < 0 but a
+    pole at (-2.25, -2.25) rising to z = 0.5 m; the +x mover's cell holds points too."""
+    from dataclasses import replace
+    sweep, frame = make_pair(index)
+    xy = np.stack(np.meshgrid(np.arange(-3.75, 0.0, 0.5), np.arange(-3.75, 0.0, 0.5)), -1)
+    road = np.concatenate([xy.reshape(-1, 2), np.full((xy.size // 2, 1), -1.7)], axis=1)
+    pole = np.array([[-2.25, -2.25, z] for z in np.linspace(-1.7, 0.5, 8)])
+    mover = np.array([[2.25, 1.25, z] for z in np.linspace(-1.7, -0.2, 5)])
+    xyz = np.concatenate([road, pole, mover]).astype(np.float32)
+    n = len(xyz)
+    sweep = replace(sweep, points=xyz)
+    frame = replace(frame, point_velocity=np.zeros((n, 2), np.float32),
+                    point_dynamic=np.zeros(n, bool))
+    return sweep, frame
+
+
+def bev_pixel(pix: np.ndarray, xy) -> tuple[int, int, int]:
+    u, v = bev_pixels(GRID, np.asarray(xy, dtype=np.float64))
+    return tuple(int(c) for c in pix[int(v), int(u)])
+
+
+def test_bev_image_tells_empty_static_and_moving_cells_apart(tmp_path):
+    """bev/velocity is (W, H) RGB: road-only and empty cells dark, the pole grey, the mover red."""
+    with Recorder(tmp_path / "a.rrd", config=VizConfig(max_speed_mps=5.0)) as rec:
+        rec.log_frame(*_pair_with_a_pole_and_road())
     img = read_rrd(tmp_path / "a.rrd")["/bev/velocity"]
     fmt = img["Image:format"][0][0]
     H, W = GRID.shape
     assert (fmt["height"], fmt["width"]) == (W, H)
     pix = np.array(img["Image:buffer"][0][0], np.uint8).reshape(W, H, 3)
-    u, v = bev_pixels(GRID, np.array([2.25, 1.25]))
-    assert tuple(pix[int(v), int(u)]) == (255, 0, 0)
-    assert np.sum(np.any(pix != 255, axis=-1)) == 1
+    assert bev_pixel(pix, [2.25, 1.25]) == (255, 0, 0)              # moving +x, full speed
+    assert bev_pixel(pix, [-2.25, -2.25]) == STATIC_CELL_RGB         # the pole: occupied, static
+    assert bev_pixel(pix, [-1.25, -3.25]) == EMPTY_CELL_RGB          # road returns only
+    assert bev_pixel(pix, [2.25, -2.25]) == EMPTY_CELL_RGB           # no returns at all
+    kinds = {tuple(c) for c in pix.reshape(-1, 3)}
+    assert kinds == {(255, 0, 0), STATIC_CELL_RGB, EMPTY_CELL_RGB}
+
+
+def test_bev_colours_of_the_three_kinds_are_far_apart():
+    """Empty, static and the slowest moving cell differ by at least 100 RGB levels pairwise."""
+    vx = np.array([0.0, 0.0, 0.05], np.float32)  # empty, static, moving at 0.05 m/s of 10
+    rgb = bev_rgb(vx, np.zeros(3, np.float32), np.array([False, True, True]),
+                  max_speed_mps=10.0).astype(float)
+    gaps = [np.linalg.norm(rgb[i] - rgb[j]) for i, j in ((0, 1), (0, 2), (1, 2))]
+    assert min(gaps) > 100, rgb
+
+
+def test_bev_rgb_rejects_mismatched_shapes():
+    """vx, vy and the occupancy mask must share one shape."""
+    with pytest.raises(InputError, match="one shape"):
+        bev_rgb(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((3, 2), bool), max_speed_mps=1.0)
+
+
+def _mover(x: float, y: float, speed: float, track: int) -> MotionObject:
+    return MotionObject(np.array([x, y, 0.0]), np.array([4.0, 2.0, 1.5]), 0.0,
+                        np.array([speed, 0.0]), track_id=track)
+
+
+def test_labels_go_to_the_nearest_movers_that_do_not_cover_each_other():
+    """Static objects get no label; a mover beside a nearer labelled one is skipped; at most N."""
+    from viz.log import readable_objects
+    objects = [_mover(30.0, 0.0, 5.0, 0), _mover(5.0, 0.0, 0.1, 1),   # far mover, near static
+               _mover(8.0, 0.0, 3.0, 2), _mover(9.0, 4.0, 3.0, 3),    # near mover, its neighbour
+               _mover(-12.0, 20.0, 2.0, 4), _mover(0.0, -40.0, 2.0, 5)]
+    kw = dict(moving_speed_mps=0.8, label_footprint_m=(5.0, 18.0))
+    assert readable_objects(objects, max_labels=10, **kw) == [2, 4, 0, 5]
+    assert readable_objects(objects, max_labels=2, **kw) == [2, 4]
+
+
+def test_only_readable_labels_are_drawn(tmp_path):
+    """Boxes keep every label but hide them; the label entities draw the chosen ones only."""
+    from dataclasses import replace
+    sweep, frame = make_pair(0)
+    frame = replace(frame, objects=[_mover(8.0, 0.0, 3.0, 2), _mover(9.0, 4.0, 3.0, 3),
+                                    _mover(3.0, 3.0, 0.0, 7)])
+    with Recorder(tmp_path / "a.rrd") as rec:
+        rec.log_frame(sweep, frame)
+    rrd = read_rrd(tmp_path / "a.rrd")
+    boxes = rrd["/world/ego/lidar/objects"]
+    assert boxes["Boxes3D:labels"][0] == ["#2 3.0 m/s", "#3 3.0 m/s", "#7 0.0 m/s"]
+    assert boxes["Boxes3D:show_labels"][0] == [False]
+    assert rrd["/world/ego/lidar/object_labels"]["Points3D:labels"][0] == ["#2 3.0 m/s"]
+    assert np.allclose(rrd["/world/ego/lidar/object_labels"]["Points3D:positions"][0],
+                       [[8.0, 0.0, 0.75]])
+    assert rrd["/bev/velocity/labels"]["Points2D:labels"][0] == ["#2 3.0 m/s"]
+
+
+def test_blueprint_hides_the_side_panels_and_follows_the_sensor(tmp_path):
+    """The recording's default blueprint: side panels collapsed, the 3D view at world/ego."""
+    import rerun.blueprint as rrb
+    record(tmp_path / "a.rrd", n_frames=1)
+    reader = rr.chunk.RrdReader(tmp_path / "a.rrd")
+    (bp,) = reader.blueprints()
+    found = {}
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        for name in rb.schema.names:
+            if not pa.types.is_timestamp(rb.column(name).type):
+                found.setdefault((chunk.entity_path, name), rb.column(name).to_pylist())
+    states = {e: v for (e, n), v in found.items() if n.endswith(":state")}
+    collapsed = [[rrb.components.PanelState.Collapsed.value]]
+    assert states == {"/blueprint_panel": collapsed, "/selection_panel": collapsed,
+                      "/time_panel": collapsed}
+    origins = [v[0] for (e, n), v in found.items() if n.endswith(":space_origin")]
+    assert ["world/ego"] in origins
 
 
 def test_ground_plane_is_placed_at_the_grid_corner(tmp_path):

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.grid import GridConfig
+from workbench.grid import GridConfig, metric_to_cell
+from workbench.ground import road_only_cells
 
-__all__ = ["bev_image", "bev_pixels", "bev_vectors", "box_corners_xy", "ground_texture"]
+__all__ = ["bev_image", "bev_pixels", "bev_vectors", "box_corners_xy", "ground_texture",
+           "occupied_cells"]
 
 
 def bev_image(tensor_hw: np.ndarray) -> np.ndarray:
@@ -56,3 +58,17 @@ def box_corners_xy(center_xy: np.ndarray, length_width: np.ndarray, yaw_rad: np.
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (M, 2, 2) sensor_from_box
     return np.einsum("mij,mkj->mki", rot, local) + np.asarray(center_xy)[:, None, :]
+
+
+def occupied_cells(grid: GridConfig, xyz: np.ndarray, *, clearance_m: float) -> np.ndarray:
+    """(N, 3) sensor-frame points -> (H, W) bool, grid-ordered: the cells holding a point at
+    least `clearance_m` above the local ground (`workbench.ground`). Cells with road returns
+    only are not occupied: the road would otherwise paint the whole sensor range."""
+    H, W = grid.shape
+    xyz = np.asarray(xyz, dtype=np.float32)
+    ij = metric_to_cell(grid, xyz[:, :2])
+    flat = np.where(ij[:, 0] >= 0, ij[:, 0] * W + ij[:, 1], -1)  # (N,) flat cell, -1 outside
+    has_points = np.zeros(H * W, dtype=bool)
+    has_points[flat[flat >= 0]] = True
+    road = road_only_cells(grid, flat, xyz[:, 2], clearance_m)
+    return has_points.reshape(H, W) & ~road

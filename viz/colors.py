@@ -9,6 +9,10 @@ Convention (every stream and the legend use it):
 - Grids (`velocity_rgb`): white where the velocity is zero (the paper's figures). The ground-plane
   texture (`velocity_rgba`) makes zero-velocity cells fully transparent instead, so that the
   static world does not paint the 3D view white.
+- The BEV image (`bev_rgb`) tells three kinds of cell apart: empty (no point, or road only)
+  is near-black `EMPTY_CELL_RGB`, occupied but static is grey `STATIC_CELL_RGB`, and only a cell
+  with a non-zero velocity is HSV-coded (its lightest, a slow mover, is near-white, which
+  neither of the other two is).
 - Points (`point_rgb`): points flagged static are mid grey `STATIC_POINT_RGB`; dynamic points use
   the grid's colour of their own velocity.
 - Non-finite velocities count as zero.
@@ -22,7 +26,10 @@ import numpy as np
 from workbench.errors import InputError
 
 __all__ = [
+    "EMPTY_CELL_RGB",
+    "STATIC_CELL_RGB",
     "STATIC_POINT_RGB",
+    "bev_rgb",
     "hsv_to_rgb",
     "hsv_wheel",
     "point_rgb",
@@ -32,6 +39,8 @@ __all__ = [
 ]
 
 STATIC_POINT_RGB = (128, 128, 128)
+EMPTY_CELL_RGB = (20, 22, 26)
+STATIC_CELL_RGB = (105, 105, 105)
 
 
 def hsv_to_rgb(h_deg: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -93,6 +102,22 @@ def velocity_rgba(vx: np.ndarray, vy: np.ndarray, *, max_speed_mps: float) -> np
         raise InputError(f"max_speed_mps must be > 0, got {max_speed_mps}")
     rgb, moving = _rgb_moving(vx, vy, max_speed_mps)
     return np.concatenate([rgb, (moving * np.uint8(255)).astype(np.uint8)[..., None]], axis=-1)
+
+
+def bev_rgb(vx: np.ndarray, vy: np.ndarray, occupied: np.ndarray, *, max_speed_mps: float
+            ) -> np.ndarray:
+    """(...) vx, vy in m/s, (...) bool occupied -> (..., 3) uint8: moving cells HSV-coded,
+    static occupied cells `STATIC_CELL_RGB`, the rest `EMPTY_CELL_RGB`."""
+    if not max_speed_mps > 0:
+        raise InputError(f"max_speed_mps must be > 0, got {max_speed_mps}")
+    occupied = np.asarray(occupied, dtype=bool)
+    if occupied.shape != np.shape(vx) or np.shape(vx) != np.shape(vy):
+        raise InputError(f"expected vx, vy and occupied of one shape, got {np.shape(vx)}, "
+                         f"{np.shape(vy)} and {occupied.shape}")
+    rgb, moving = _rgb_moving(vx, vy, max_speed_mps)
+    rgb[~moving] = EMPTY_CELL_RGB
+    rgb[~moving & occupied] = STATIC_CELL_RGB
+    return rgb
 
 
 def point_rgb(velocity: np.ndarray, dynamic: np.ndarray, *, max_speed_mps: float) -> np.ndarray:

@@ -20,6 +20,7 @@ import rerun.blueprint as rrb
 from readers.sweep import Sweep
 from readers.writer import atomic_path
 from viz import log as vlog
+from viz.bev import occupied_cells
 from workbench.errors import InputError, OutputWriteError
 from workbench.frame import MotionFrame
 
@@ -37,6 +38,10 @@ class VizConfig:
     `arrow_s`: arrows show the distance covered in this many seconds. `moving_speed_mps`: the
     plots count objects at least this fast (the paper's dynamic threshold 0.8 m/s).
     `ego_path_max_points`: the logged ego path is thinned to at most this many vertices.
+    `occupied_clearance_m`: a BEV cell is drawn as occupied (grey) when it holds a point at
+    least this high above the local ground. `label_max`, `label_footprint_m`: at most this many
+    moving objects get a drawn label, nearest first, none covering another's
+    (`viz.log.readable_objects`).
     """
 
     max_speed_mps: float = 10.0
@@ -50,7 +55,9 @@ class VizConfig:
     arrow_s: float = 1.0
     moving_speed_mps: float = 0.8
     ego_path_max_points: int = 2000
-    collapse_panels: bool = False
+    occupied_clearance_m: float = 0.3
+    label_max: int = 6
+    label_footprint_m: tuple[float, float] = (5.0, 18.0)
 
     def __post_init__(self) -> None:
         if not self.max_speed_mps > 0:
@@ -58,9 +65,9 @@ class VizConfig:
         for name in ("point_every", "frame_every", "ego_path_max_points"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.max_points < 0 or self.frame_start < 0:
-            raise InputError(f"max_points and frame_start must be >= 0, got {self.max_points} "
-                             f"and {self.frame_start}")
+        if self.max_points < 0 or self.frame_start < 0 or self.label_max < 0:
+            raise InputError(f"max_points, frame_start and label_max must be >= 0, got "
+                             f"{self.max_points}, {self.frame_start} and {self.label_max}")
         if self.frame_end is not None and self.frame_end < self.frame_start:
             raise InputError(f"frame_end {self.frame_end} is before frame_start "
                              f"{self.frame_start}")
@@ -80,25 +87,41 @@ class VizConfig:
         return slice(0, n, step)
 
 
+# The 3D eye rides behind and above the sensor (`world/ego`, REP-103), looking ahead and down
+# at the road, so that the ground fills the view rather than the sky.
+_EYE_IN_EGO_M = (-22.0, 0.0, 20.0)
+_LOOK_AT_IN_EGO_M = (16.0, 0.0, -2.0)
+
+
 def default_blueprint(config: VizConfig = VizConfig()) -> rrb.Blueprint:
-    """3D view of `world`, the BEV velocity image with its objects, p(dynamic), legend, plots."""
+    """3D chase view, the BEV image with its objects, p(dynamic), legend, plots; no side panels.
+
+    The same blueprint goes into every recording (`annotate --rrd` and `view X.motion.mcap`).
+    """
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="3D (world)", origin="world"),
+            rrb.Spatial3DView(
+                name="3D (follows the sensor)", origin=vlog.EGO, contents="/world/**",
+                eye_controls=rrb.EyeControls3D(position=_EYE_IN_EGO_M,
+                                               look_target=_LOOK_AT_IN_EGO_M,
+                                               eye_up=(0.0, 0.0, 1.0)),
+            ),
             rrb.Vertical(
-                rrb.Spatial2DView(name="BEV velocity (up +x, left +y)", origin=vlog.BEV_VELOCITY),
+                rrb.Spatial2DView(name="BEV (up = forward): grey static, colour moving",
+                                  origin=vlog.BEV_VELOCITY),
                 rrb.Horizontal(
                     rrb.Spatial2DView(name="p(dynamic)", origin=vlog.BEV_DYNAMIC),
-                    rrb.Spatial2DView(name=f"hue = direction, white = 0, "
-                                           f"full = {config.max_speed_mps:g} m/s",
+                    rrb.Spatial2DView(name=f"direction; rim {config.max_speed_mps:g} m/s",
                                       origin="legend"),
                 ),
-                rrb.TimeSeriesView(name="moving objects / mean speed (m/s)", origin="plots"),
-                row_shares=[3, 2, 2],
+                rrb.TimeSeriesView(name="moving objects, mean speed (m/s)", origin="plots"),
+                row_shares=[5, 3, 2],
             ),
             column_shares=[3, 2],
         ),
-        collapse_panels=config.collapse_panels,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
     )
 
 
@@ -151,11 +174,16 @@ class Recorder:
         keep = cfg.point_indices(len(sweep))
         vlog.log_points(rec, sweep.xyz[keep], frame.point_velocity[keep],
                         frame.point_dynamic[keep], max_speed_mps=cfg.max_speed_mps)
+        occupied = occupied_cells(frame.grid, sweep.xyz, clearance_m=cfg.occupied_clearance_m)
         vlog.log_velocity_grid(rec, frame.grid, frame.velocity, max_speed_mps=cfg.max_speed_mps,
-                               ground_z_m=cfg.ground_z_m, ground_plane=cfg.ground_plane)
+                               ground_z_m=cfg.ground_z_m, ground_plane=cfg.ground_plane,
+                               occupied=occupied)
         vlog.log_dynamic_grid(rec, frame.dynamic_prob)
+        labelled = vlog.readable_objects(frame.objects, moving_speed_mps=cfg.moving_speed_mps,
+                                         max_labels=cfg.label_max,
+                                         label_footprint_m=cfg.label_footprint_m)
         vlog.log_objects(rec, frame.grid, frame.objects, max_speed_mps=cfg.max_speed_mps,
-                         arrow_s=cfg.arrow_s)
+                         arrow_s=cfg.arrow_s, labelled=labelled)
         vlog.log_object_stats(rec, frame.objects, moving_speed_mps=cfg.moving_speed_mps)
         self._path.append(world_from_sensor[:3, 3].copy())
         vlog.log_ego_path(rec, _thin(np.stack(self._path), cfg.ego_path_max_points))

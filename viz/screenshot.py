@@ -53,9 +53,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _stderr_tail(path: Path, n_chars: int = 800) -> str:
-    text = path.read_text(errors="replace") if path.exists() else ""
-    return " ".join(text.split())[-n_chars:]
+def _stderr_tail(path: Path, n_chars: int = 600) -> str:
+    """The viewer's error lines (its first-run analytics notice left out), or its last words."""
+    lines = path.read_text(errors="replace").splitlines() if path.exists() else []
+    errors = [ln for ln in lines if "ERROR" in ln or "panicked" in ln]
+    return " ".join(" ".join(errors or lines[-3:]).split())[-n_chars:]
 
 
 def screenshot(rrd: str | os.PathLike, out_png: str | os.PathLike, *, frame: int | None = None,
@@ -77,6 +79,7 @@ def screenshot(rrd: str | os.PathLike, out_png: str | os.PathLike, *, frame: int
     with tempfile.TemporaryDirectory(prefix="workbench-shot-") as d:
         port = _free_port()
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "error"),
+               "RUST_LOG_STYLE": "never",
                **{k: d for k in ("XDG_RUNTIME_DIR", "XDG_CONFIG_HOME", "XDG_DATA_HOME",
                                  "XDG_CACHE_HOME")}}
         err_path = Path(d) / "viewer.stderr"
@@ -103,7 +106,7 @@ def screenshot(rrd: str | os.PathLike, out_png: str | os.PathLike, *, frame: int
                     viewer = None
                     time.sleep(0.1)
             try:
-                viewer.set_settings({"use_viewer_catalog": False})
+                viewer.set_settings({"use_viewer_catalog": False, "show_notification_toasts": False})
                 viewer.open(str(Path(rrd).resolve()))
                 _wait_loaded(viewer, summary.frames, deadline)
                 if frame is not None:
@@ -112,8 +115,8 @@ def screenshot(rrd: str | os.PathLike, out_png: str | os.PathLike, *, frame: int
                 state = viewer.get_state()
             except TimeoutError as e:
                 raise fail(str(e)) from None
-            except RuntimeError as e:
-                raise fail(f"failed: {e}") from None
+            except (RuntimeError, ConnectionError) as e:  # what rerun's client raises
+                raise fail(f"failed: {' '.join(str(e).split())[:300]}") from None
             if frame is not None:
                 shown = [(r.current_timeline, r.current_time) for r in state.recordings
                          if r.store_id == state.active_recording]
@@ -141,13 +144,22 @@ def _wait_loaded(viewer, frames: tuple[int, ...], deadline: float) -> None:
 
 
 def _settled_picture(viewer, deadline: float) -> bytes:
-    """The viewer's PNG once two pictures in a row have the same pixels."""
-    previous = None
+    """The viewer's PNG once two pictures in a row are the same.
+
+    A picture that the software renderer does not finish within the viewer's own wait (a busy
+    machine) is asked for again; it is not a failure until `_MAX_PICTURES` tries have gone.
+    """
+    previous, failure = None, None
     for _ in range(_MAX_PICTURES):
-        png = viewer.take_screenshot()
+        if time.monotonic() > deadline:
+            break
+        try:
+            png = viewer.take_screenshot()
+        except (RuntimeError, ConnectionError) as e:
+            previous, failure = None, " ".join(str(e).split())[:200]
+            continue
         if png == previous:  # one encoder, one setting: the same pixels give the same bytes
             return png
         previous = png
-        if time.monotonic() > deadline:
-            break
-    raise TimeoutError(f"never painted the same picture twice in {_MAX_PICTURES} tries")
+    raise TimeoutError(f"never painted the same picture twice in {_MAX_PICTURES} tries"
+                       + (f" (last failure: {failure})" if failure else ""))

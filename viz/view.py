@@ -86,7 +86,10 @@ def render_motion_mcap(src: str | os.PathLike, dst: str | os.PathLike, *,
     Poses come from `world_from_sensor`, else from the log's own LiDAR and pose records
     (`poses_from_log`), else every sweep sits at the world origin.
     """
+    from readers.mcap_io import McapSource
+
     src = Path(src)
+    McapSource(src)  # no MCAP log at all: that error, before any warning about its poses
     if world_from_sensor is None and poses_from_log:
         world_from_sensor = _poses_from_log(src)
     with Recorder(dst, config=config, overwrite=overwrite, protect=(src,)) as rec:
