@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from collections import Counter
+from typing import Iterable, Iterator
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -13,6 +14,26 @@ __all__ = ["batch_progress", "print_report", "print_status"]
 
 _STYLE = {"done": "green", "failed": "red", "quarantined": "yellow", "pending": "cyan",
           "running": "blue"}
+
+
+def _short_names(uris: Iterable[str]) -> dict[str, str]:
+    """Each input's file name, with as many of its parent folders as tell it apart from every
+    other input's (`a/x/log.mcap`, `b/x/log.mcap` -> `a/x/log.mcap`, `b/x/log.mcap`; `c/y.mcap` ->
+    `y.mcap`). The tables show these; the JSON report keeps the full paths."""
+    split = {u: u.rstrip("/").split("/") for u in set(uris)}
+    names: dict[str, str] = {}
+    k = 1
+    while len(names) < len(split):
+        counts = Counter(tuple(parts[-k:]) for parts in split.values())
+        for u, parts in split.items():
+            if u not in names and (counts[tuple(parts[-k:])] == 1 or k >= len(parts)):
+                names[u] = "/".join(parts[-k:])
+        k += 1
+    return names
+
+
+def _input_column(table: Table) -> None:
+    table.add_column("input", overflow="fold")  # never cut: a cut name tells no log apart
 
 
 def _eta(s: float | None) -> str:
@@ -46,20 +67,24 @@ def print_report(report) -> None:
     console = Console()
     if report.dry_run:
         table = Table(title=f"dry run: {report.total} logs -> {report.out}")
-        for col in ("input", "key", "output", "action", "ledger status"):
+        _input_column(table)
+        for col in ("key", "output", "action", "ledger status"):
             table.add_column(col)
+        names = _short_names(j["input"] for j in report.jobs)
         for j in report.jobs:
-            table.add_row(j["input"], j["key"], j["output"], j["action"], j["status"])
+            table.add_row(names[j["input"]], j["key"], j["output"], j["action"], j["status"])
         console.print(table)
         _print_unreadable(console, report)
         return
     table = Table(title=f"batch -> {report.out}")
-    for col in ("input", "status", "attempts", "sweeps", "error"):
+    _input_column(table)
+    for col in ("status", "attempts", "sweeps", "error"):
         table.add_column(col)
+    names = _short_names(j["input"] for j in report.jobs)
     for j in report.jobs:
         err = f"{j['error_class']}: {j['error'].strip().splitlines()[-1] if j['error'] else ''}" \
             if j["error_class"] else ""
-        table.add_row(j["input"], f"[{_STYLE.get(j['status'], '')}]{j['status']}[/]",
+        table.add_row(names[j["input"]], f"[{_STYLE.get(j['status'], '')}]{j['status']}[/]",
                       str(j["attempts"]), str(j["sweeps"]), err[:120])
     console.print(table)
     counts = ", ".join(f"{k}: {v}" for k, v in sorted(report.counts.items()))
@@ -79,10 +104,11 @@ def _print_unreadable(console: Console, report) -> None:
                       f"serves both")
     if report.unreadable:
         table = Table(title="unreadable inputs (no job: could not be read to hash them)")
-        table.add_column("input")
+        _input_column(table)
         table.add_column("error")
+        names = _short_names(u["input"] for u in report.unreadable)
         for u in report.unreadable:
-            table.add_row(u["input"], u["error"][:120])
+            table.add_row(names[u["input"]], u["error"][:120])
         console.print(table)
 
 
@@ -98,9 +124,11 @@ def print_status(status) -> None:
     console.print(f"{status.sweeps} sweeps annotated; ledger {status.ledger}")
     if status.problems:
         probs = Table(title="failed and quarantined")
-        for col in ("input", "status", "attempts", "error"):
+        _input_column(probs)
+        for col in ("status", "attempts", "error"):
             probs.add_column(col)
+        names = _short_names(p["input"] for p in status.problems)
         for p in status.problems:
-            probs.add_row(p["input"], p["status"], str(p["attempts"]),
+            probs.add_row(names[p["input"]], p["status"], str(p["attempts"]),
                           f"{p['error_class']}: {' '.join(p['error'])}"[:120])
         console.print(probs)

@@ -167,7 +167,7 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
     state = Path(config.state_dir) if config.state_dir else default_state_dir(config.out)
     refs = resolve_sources(list(srcs), exclude=config.out)
     weights, ckpt_sha = resolve_weights(config.weights)
-    store = open_store(config.out)
+    store = open_store(config.out, create=not config.dry_run)  # a dry run writes nothing
     if config.dry_run:
         ledger = (Ledger(state, lock=False, create=False)
                   if (state / LEDGER_NAME).exists() else None)

@@ -65,12 +65,17 @@ class OutputStore:
 
 
 class LocalStore(OutputStore):
-    def __init__(self, out: str | Path) -> None:
+    """`create=False` (a dry run) leaves a missing folder missing: it lists as empty."""
+
+    def __init__(self, out: str | Path, *, create: bool = True) -> None:
         self.root = Path(out).resolve()
-        self.root.mkdir(parents=True, exist_ok=True)
+        if create:
+            self.root.mkdir(parents=True, exist_ok=True)
         self.uri_root = str(self.root)
 
     def listing(self) -> dict[str, str]:
+        if not self.root.is_dir():
+            return {}
         return {e.name: _local_stamp(e.path) for e in os.scandir(self.root)
                 if e.is_file() and not e.name.startswith(".")}
 
@@ -129,8 +134,9 @@ class S3Store(OutputStore):
             return None
 
 
-def open_store(out_uri: str) -> OutputStore:
-    return S3Store(out_uri) if is_s3(out_uri) else LocalStore(out_uri)
+def open_store(out_uri: str, *, create: bool = True) -> OutputStore:
+    """The store of `out_uri`; a local folder is created unless `create` is False."""
+    return S3Store(out_uri) if is_s3(out_uri) else LocalStore(out_uri, create=create)
 
 
 def _fsync_dir(path: Path) -> None:
