@@ -1,5 +1,6 @@
-"""The MCAP format's own conformance suite: every variant read by both of McapSource's paths
-(and by the indexed one again with payload views and its read-ahead thread).
+"""The MCAP format's own conformance suite: every variant read by the path its features send it
+to (`expected_mode`) and, forced, by the scan path too (and again with payload views and the
+read-ahead thread).
 
 Each JSON in ../shared/data/mcap-conformance lists the records of one .mcap variant in file order
 (chunk and message-index records implied by the `ch`/`mx` features). The test builds the binary
@@ -103,6 +104,18 @@ def build(spec: dict) -> tuple[bytes, list]:
     return bytes(out), records
 
 
+def expected_mode(features: set[str], records: list) -> str:
+    """The path `McapSource` must take for a variant it opens normally. The indexed path reads
+    messages through the chunk indexes and needs everything else from the summary, without a
+    scan: chunk indexes (`chx`, which implies chunks), every channel (`rch`: channels repeated
+    in the summary) and the schema of every channel that has one (`rsh`). A variant with no
+    channel at all has nothing to index. Every other variant is read by scanning."""
+    channels = _data_records(records, Channel)
+    schemas_known = "rsh" in features or all(c.schema_id == 0 for c in channels)
+    indexed = bool(channels) and {"chx", "rch"} <= features and schemas_known
+    return "indexed" if indexed else "scan"
+
+
 def _data_records(records: list, kind) -> list:
     out = []
     for rec in records:
@@ -118,11 +131,13 @@ def _data_records(records: list, kind) -> list:
 @pytest.mark.parametrize("spec_path", FILES, ids=[p.stem for p in FILES])
 def test_variant_reads_exactly_its_records(spec_path: Path, recover: bool, tmp_path):
     """Schemas, channels, messages (log-time order), attachments and metadata come out exactly."""
-    data, records = build(json.loads(spec_path.read_text()))
+    spec = json.loads(spec_path.read_text())
+    data, records = build(spec)
     path = tmp_path / "variant.mcap"
     path.write_bytes(data)
     src = McapSource(path, recover=recover)
-    assert src.mode == ("scan" if recover else src.mode)
+    features = set(spec["meta"]["variant"]["features"])
+    assert src.mode == ("scan" if recover else expected_mode(features, records))
     assert src.health.ok, src.health.problems
     assert src.schemas == {s.id: s for s in _data_records(records, Schema)}
     assert src.channels == {c.id: c for c in _data_records(records, Channel)}
@@ -157,3 +172,16 @@ def test_suite_has_every_variant():
     if not FILES:
         pytest.skip(f"conformance suite not found at {DATA}")
     assert len(FILES) == 416
+
+
+def test_both_paths_serve_variants():
+    """48 of the 416 variants go to the indexed path in the normal mode, the other 368 to the
+    scan path: each path has variants of its own, so the mode assertion above can fail."""
+    if not FILES:
+        pytest.skip(f"conformance suite not found at {DATA}")
+    modes = []
+    for spec_path in FILES:
+        spec = json.loads(spec_path.read_text())
+        _, records = build(spec)
+        modes.append(expected_mode(set(spec["meta"]["variant"]["features"]), records))
+    assert (modes.count("indexed"), modes.count("scan")) == (48, 368)
