@@ -166,15 +166,16 @@ def _fox_pose(m) -> list:
              _v(m.pose.position))]
 
 
+_ROS_BY_KIND = {PoseKind.TF: _ros_tf, PoseKind.ODOMETRY: _ros_odom,
+                PoseKind.POSE_STAMPED: _ros_pose}
 _EXTRACTORS: dict[tuple[str, str], Callable[[Any], list]] = {
     _ROS_TF: _ros_tf, ("ros2msg", "tf2_msgs/TFMessage"): _ros_tf,
     ("ros2msg", "nav_msgs/msg/Odometry"): _ros_odom, ("ros2msg", "nav_msgs/Odometry"): _ros_odom,
     ("ros2msg", "geometry_msgs/msg/PoseStamped"): _ros_pose,
     ("ros2msg", "geometry_msgs/PoseStamped"): _ros_pose,
     _FOX_TF: _fox_tf, _FOX_TFS: _fox_tfs, ("protobuf", "foxglove.PoseInFrame"): _fox_pose,
-    **{("ros1msg", name): functools.partial(
-        {PoseKind.TF: _ros_tf, PoseKind.ODOMETRY: _ros_odom, PoseKind.POSE_STAMPED: _ros_pose}[kind],
-        ns=_ros1_ns) for name, kind in _ROS1_NAMES.items()},
+    **{("ros1msg", name): functools.partial(_ROS_BY_KIND[kind], ns=_ros1_ns)
+       for name, kind in _ROS1_NAMES.items()},
 }
 
 

@@ -82,14 +82,12 @@ def _tf(store, t_ns: int, parent: str, child: str, pose: np.ndarray):
 
 def _odometry(store, t_ns: int, pose: np.ndarray):
     T = store.types
-    cov = np.zeros(36)
+    cov, zero = np.zeros(36), T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0)
     return T[ODOM](
         header=_header(store, t_ns, "odom"), child_frame_id="base_link",
         pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(store, pose), covariance=cov),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0),
-                                               angular=T["geometry_msgs/msg/Vector3"](x=0, y=0, z=0)),
-            covariance=cov))
+            twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=cov))
 
 
 def _pose_stamped(store, t_ns: int, pose: np.ndarray):

@@ -46,7 +46,8 @@ def _input_messages(path: Path, fmt: str) -> Counter:
     """(topic, log time, data) of every message, read by the library that wrote the log."""
     if fmt == "ros1-mcap":
         with open(path, "rb") as f:
-            return Counter((c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages())
+            return Counter((c.topic, m.log_time, m.data)
+                           for _, c, m in make_reader(f).iter_messages())
     if fmt == "ros1-bag":
         from rosbags.rosbag1 import Reader
     else:

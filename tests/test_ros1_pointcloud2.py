@@ -92,7 +92,7 @@ LAYOUTS = _layouts()
 
 @pytest.mark.parametrize("name", list(LAYOUTS))
 def test_ros1_decodes_as_ros2(name):
-    """Each layout, serialized as ROS 1 by rosbags, decodes to the ROS 2 decode of the same cloud."""
+    """Each layout, serialized as ROS 1 by rosbags, decodes as the same cloud does in ROS 2."""
     msg = LAYOUTS[name]
     want = decode_pointcloud2(encode_pc2(msg))
     got = decode_pointcloud2_ros1(ros1_payload(msg))
