@@ -22,7 +22,8 @@ from workbench._write_behind import WriteBehind, read_ahead
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
-from workbench.objects import ObjectConfig, point_cell_index, published_grids, published_objects
+from workbench.methods import Method, MotionCheck
+from workbench.objects import ObjectConfig, point_cell_index, published_objects
 from workbench.outputs import MotionChannelWriter
 from workbench.tracking import Tracker
 
@@ -81,13 +82,14 @@ class Copier:
 
 def annotate_records(log, behind: WriteBehind, copier: Copier, after: "AfterModel", stream,
                      adapter: InputAdapter, pipelined: bool, summary, total: int | None,
-                     progress, on_start=None) -> None:
+                     progress, on_start=None, egomotion=None) -> None:
     """Copy every record of `log` and run each sweep through `stream` (the model, in this
     thread) and `after`; the copies and `after` run in `behind`'s thread, in log order, and
     with `pipelined` the reading in a `read_ahead` thread. A stretch without sweeps is cut
     into groups of `_GROUP_BYTES`. `on_start`: called first in the reader thread
-    (`workbench._placement`)."""
-    groups = _groups(log.records(), adapter)
+    (`workbench._placement`). `egomotion`: a `workbench.odometry.EgoMotion` that replaces each
+    sweep's pose by the scans' own (in the reader thread, in log order)."""
+    groups = _groups(log.records(), adapter, egomotion)
     if pipelined:
         groups = read_ahead(groups, depth=2, name="annotate-reader", on_start=on_start)
 
@@ -120,13 +122,16 @@ def annotate_records(log, behind: WriteBehind, copier: Copier, after: "AfterMode
 _GROUP_BYTES = 8 * 1024 * 1024
 
 
-def _groups(records, adapter: InputAdapter):
+def _groups(records, adapter: InputAdapter, egomotion=None):
     """`Log.records()` -> (records to copy, sweep or None, the sweep's model input), in order:
-    the records up to and including each sweep's own (decoded and untwisted by the reader)."""
+    the records up to and including each sweep's own (decoded and untwisted by the reader),
+    each sweep with its refined pose when `egomotion` is given."""
     group, size = [], 0
     for item in records:
         if isinstance(item, Sweep):
             group.append(item.meta["record"])
+            if egomotion is not None:
+                item = egomotion.step(item)
             yield group, item, adapter(item)
             group, size = [], 0
             continue
@@ -144,9 +149,11 @@ class AfterModel:
     the tracker, the four motion channels, the rrd and `on_frame` (in the writer thread)."""
 
     def __init__(self, motion: MotionChannelWriter, tracker: Tracker, grid: GridConfig,
-                 objects: ObjectConfig, summary, recorder, on_frame) -> None:
+                 objects: ObjectConfig, summary, recorder, on_frame,
+                 check: MotionCheck | None = None) -> None:
         self.motion, self.tracker, self.grid, self.objects = motion, tracker, grid, objects
         self.summary, self.recorder, self.on_frame = summary, recorder, on_frame
+        self.check = check if check is not None else MotionCheck(Method.AMDNET, grid)
         self.track_ids: set[int] = set()
 
     def __call__(self, sweep: Sweep, step) -> None:
@@ -164,12 +171,17 @@ class AfterModel:
         xyz = sweep.xyz
         # One cell lookup per point, shared by the projection and the objects' box heights.
         cells = point_cell_index(grid, xyz)
-        # The objects see the model's own grids: they have their own body test, and the gated
-        # grids split clusters (docs/NOTES.md, Annotate: the ground gate).
-        tracks = published_objects(step, sweep, grid, self.objects, self.tracker, cells)
-        gated = published_grids(step, xyz, grid, self.objects, cells)
-        dynamic = gated.dynamic_prob >= self.objects.seg_threshold
-        point_velocity, point_dynamic = _project(gated.velocity, dynamic, cells)
+        gated = self.check(sweep, step, self.objects, cells)
+        # With the network alone the objects see its own grids: they have their own body test,
+        # and the gated grids split clusters (workbench.objects, the ground gate). With the
+        # rigid check they see what it accepted, so a rejected cluster gives no object.
+        tracks = published_objects(step if self.check.method is Method.AMDNET else gated,
+                                   sweep, grid, self.objects, self.tracker, cells)
+        if gated.point_velocity is not None:
+            point_velocity, point_dynamic = gated.point_velocity, gated.point_dynamic
+        else:
+            dynamic = gated.dynamic_prob >= self.objects.seg_threshold
+            point_velocity, point_dynamic = _project(gated.velocity, dynamic, cells)
         return MotionFrame(
             t_ns=sweep.t_ns, index=sweep.index, grid=grid, velocity=gated.velocity,
             dynamic_prob=gated.dynamic_prob, point_velocity=point_velocity,

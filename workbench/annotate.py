@@ -24,7 +24,7 @@ import json
 import os
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -40,7 +40,10 @@ from workbench.errors import ConfigError, OutputExistsError, OutputWriteError
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
+from workbench.methods import Method, MotionCheck, StaticStream, published_tracker
 from workbench.objects import ObjectConfig
+from workbench.odometry import EgoMotion, EgoMotionConfig, PoseMode
+from workbench.rigid import RigidConfig
 from workbench.outputs import Encoding, MotionChannelWriter, OutputTopics
 from workbench.tracking import Tracker, TrackerConfig
 
@@ -72,6 +75,11 @@ class AnnotateConfig:
     grid: GridConfig | None = None  # None: the model's own grid
     objects: ObjectConfig = ObjectConfig()
     tracker: TrackerConfig = TrackerConfig()
+    # What decides that something moves (`workbench.methods`) and which poses it uses
+    # (`workbench.odometry`: the log's, refined by registering the scans, or LiDAR-only).
+    method: Method = Method.HYBRID
+    ego_motion: EgoMotionConfig = EgoMotionConfig()
+    rigid: RigidConfig = RigidConfig()
 
 
 @dataclass
@@ -89,6 +97,9 @@ class AnnotateSummary:
     copied_messages: int = 0
     copied_attachments: int = 0
     copied_metadata: int = 0
+    method: str = ""
+    pose_health: dict = field(default_factory=dict)
+    pose_health_text: str = ""
     health_ok: bool = True
     health: str = ""
     rrd: str | None = None
@@ -186,20 +197,25 @@ def annotate_log(
                        background=config.pipelined)  # compression beside the writer thread
     _check_window(config, source)
 
-    model, weights_path, sha = _load_model(weights, config.device, model)
-    if config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
+    method = Method(config.method)
+    if method.uses_network:
+        model, weights_path, sha = _load_model(weights, config.device, model)
+    if method.uses_network and config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
         warnings.warn(f"--no-ego-motion with a {model.config.variant.value} model: every sweep "
                       f"gets an identity pose, so the model sees the ego's own motion as motion "
                       f"(use a no-odo checkpoint for such logs)", stacklevel=2)
     t0 = source.start_ns or 0
-    log = open_log(source, lidar_topic=config.lidar_topic,
-                   pose_source="none" if config.no_ego_motion else config.pose_source,
-                   start_ns=None if config.start_s is None else t0 + round(config.start_s * 1e9),
-                   end_ns=None if config.end_s is None else t0 + round(config.end_s * 1e9),
-                   untwist=config.untwist, on_missing_pose=MissingPose.SKIP)
-    grid = config.grid or model.config.grid
-    stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns)
-    adapter = InputAdapter(model.config.point_features)
+    log, ego = _open_with_poses(source, config, t0)
+    if method.uses_network:
+        grid = config.grid or model.config.grid
+        stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns)
+        adapter = InputAdapter(model.config.point_features)
+    else:
+        grid = config.grid or GridConfig()
+        stream = StaticStream(grid, max_gap_ns=config.max_gap_ns)
+        adapter = _no_model_input
+    egomotion = EgoMotion(ego, max_gap_ns=config.max_gap_ns)
+    check = MotionCheck(method, grid, config.rigid)
     counts = source.channel_message_counts if source.statistics is not None else {}
     total = sum(n for cid, n in counts.items()
                 if source.channels.get(cid) is not None
@@ -220,8 +236,8 @@ def annotate_log(
             copier = Copier(source, w, compression=None if config.compression is None
                             else config.compression.value)
             after = AfterModel(MotionChannelWriter(w, config.encoding, config.topics),
-                               Tracker(config.tracker), grid, config.objects, summary, recorder,
-                               on_frame)
+                               Tracker(published_tracker(method, config.tracker)), grid, config.objects, summary, recorder,
+                               on_frame, check)
             on_start = placement.pipeline_thread if placement.active else None
             behind = WriteBehind(enabled=config.pipelined, depth=3, name="annotate-writer",
                                  on_start=on_start)
@@ -229,7 +245,7 @@ def annotate_log(
                 try:
                     annotate_records(log, behind, copier, after, stream, adapter,
                                      config.pipelined, summary, total, progress,
-                                     on_start=on_start)
+                                     on_start=on_start, egomotion=egomotion)
                 except BaseException:
                     behind.close(abort=True)
                     raise
@@ -247,10 +263,12 @@ def annotate_log(
                 summary.copied_metadata += 1
             w.add_metadata("motion_workbench", {
                 "tool_version": __version__,
-                "model": model.config.variant.value,
-                "checkpoint": str(weights_path.name),
-                "checkpoint_sha256": sha,
-                "model_config": json.dumps(model.config.to_dict()),
+                "method": method.value,
+                "model": model.config.variant.value if method.uses_network else "",
+                "checkpoint": str(weights_path.name) if method.uses_network else "",
+                "checkpoint_sha256": sha if method.uses_network else "",
+                "model_config": json.dumps(model.config.to_dict()) if method.uses_network else "",
+                "pose_health": json.dumps(egomotion.health.to_dict()),
                 "annotate_config": json.dumps(_config_json(config)),
                 "lidar_topic": log.lidar_topic,
                 "pose_source": log.pose_source.describe(),
@@ -265,6 +283,9 @@ def annotate_log(
         if recorder is not None:
             _close_recorder(recorder, ok, output_path)
     summary.tracks = len(after.track_ids)
+    summary.method = method.value
+    summary.pose_health = egomotion.health.to_dict()
+    summary.pose_health_text = egomotion.health.describe()
     sk = log.skipped
     summary.skipped = {k: v for k, v in (("missing_pose", sk.missing_pose), ("empty", sk.empty),
                                          ("undecodable", sk.undecodable)) if v}
@@ -274,6 +295,39 @@ def annotate_log(
     summary.rrd = str(rrd_path) if rrd_path is not None else None
     summary.seconds = time.perf_counter() - t_start
     return summary
+
+
+def _no_model_input(sweep: Sweep) -> None:
+    return None  # the rigid method has no network input
+
+
+def _open_with_poses(source: McapSource, config: AnnotateConfig, t0: int):
+    """The log opened with its pose source, and the ego-motion settings that go with it. A log
+    without any pose source is annotated with LiDAR-only odometry (with a warning) unless the
+    poses were asked for (`--pose-source`, `--ego-motion logged`); `--no-ego-motion` keeps the
+    identity poses as they are."""
+    from workbench.errors import SourceNotFoundError
+
+    ego = config.ego_motion
+    kw = dict(lidar_topic=config.lidar_topic,
+              start_ns=None if config.start_s is None else t0 + round(config.start_s * 1e9),
+              end_ns=None if config.end_s is None else t0 + round(config.end_s * 1e9),
+              untwist=config.untwist, on_missing_pose=MissingPose.SKIP)
+    if config.no_ego_motion:
+        return open_log(source, pose_source="none", **kw), replace(ego, mode=PoseMode.LOGGED)
+    if ego.mode is PoseMode.LIDAR:
+        return open_log(source, pose_source="none", untwist=False, **{
+            k: v for k, v in kw.items() if k != "untwist"}), ego
+    try:
+        return open_log(source, pose_source=config.pose_source, **kw), ego
+    except SourceNotFoundError:
+        if config.pose_source is not None or ego.mode is PoseMode.LOGGED:
+            raise
+        log = open_log(source, pose_source="none", **{k: v for k, v in kw.items()
+                                                       if k != "untwist"})
+        warnings.warn("the log has no pose source: its ego motion comes from LiDAR odometry "
+                      "(registration of each sweep to the previous one)", stacklevel=3)
+        return log, replace(ego, mode=PoseMode.LIDAR)
 
 
 def _empty_window(config: AnnotateConfig, source: McapSource) -> str:

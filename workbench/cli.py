@@ -128,6 +128,16 @@ def annotate_cmd(
     no_ego_motion: bool = typer.Option(False, "--no-ego-motion",
                                        help="Annotate a log without poses (identity warps)."),
     no_untwist: bool = typer.Option(False, "--no-untwist", help="Do not de-skew sweeps."),
+    method: str = typer.Option(
+        "hybrid", "--method",
+        help="hybrid (the network proposes, a rigid-motion check of each cluster against the "
+             "previous sweep disposes), amdnet (the network alone) or rigid (the check alone, "
+             "no network)."),
+    ego_motion: str = typer.Option(
+        "refine", "--ego-motion",
+        help="refine (register each sweep to the previous one from the logged motion), logged "
+             "(the log's poses as they are) or lidar (LiDAR-only odometry; also used, with a "
+             "warning, for a log without any pose source)."),
     compression: str = typer.Option(
         "input", "--compression",
         help="Output chunks: input (the input's: its chunks are copied whole), none, lz4 or "
@@ -164,10 +174,19 @@ def annotate_cmd(
     if compression not in choices:
         raise typer.BadParameter(f"--compression must be one of {', '.join(choices)}, got "
                                  f"{compression!r}")
+    from workbench.methods import Method
+    from workbench.odometry import EgoMotionConfig, PoseMode
+
+    try:
+        chosen, pose_mode = Method(method), PoseMode(ego_motion)
+    except ValueError:
+        raise typer.BadParameter(f"--method must be hybrid, amdnet or rigid and --ego-motion "
+                                 f"refine, logged or lidar, got {method!r} and {ego_motion!r}")
     config = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, start_s=start,
                             end_s=end, untwist=not no_untwist, no_ego_motion=no_ego_motion,
                             encoding=enc, device=device, compression=choices[compression],
-                            torch_threads=threads or default_torch_threads())
+                            torch_threads=threads or default_torch_threads(),
+                            method=chosen, ego_motion=EgoMotionConfig(mode=pose_mode))
     with annotate_progress(enabled=not quiet and not json_summary) as progress:
         summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
                                rrd_path=rrd, progress=progress)
@@ -367,7 +386,7 @@ def eval_cmd(
                                                  help="Seconds per simulated log (preset: 20)."),
     weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet checkpoint; repeat "
                                       "for variants (default: the shipped weights, if installed)."),
-    baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle", "--baselines",
+    baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle,rigid", "--baselines",
                                   help="Comma-separated baselines; '' for none."),
     period: float = typer.Option(0.1, "--period", help="Sweep period, s: flow = velocity x period."),
     warmup: int = typer.Option(1, "--warmup", help="Sweeps per log run but not scored."),

@@ -44,6 +44,11 @@ def print_annotate_summary(summary) -> None:
                             f"{summary.seconds:.1f} s)")
     table.add_row("moving objects", f"{summary.moving_objects} over all frames, "
                                     f"{summary.tracks} tracks")
+    table.add_row("method", summary.method)
+    if summary.pose_health_text:
+        suspect = summary.pose_health.get("suspect")
+        text = escape(summary.pose_health_text)
+        table.add_row("ego motion", f"[yellow]{text}[/yellow]" if suspect else text)
     table.add_row("copied", f"{summary.copied_messages} messages, {summary.copied_attachments} "
                             f"attachments, {summary.copied_metadata} metadata")
     if summary.resets:

@@ -148,6 +148,9 @@ class FlowStats:
         self.threeway_epe = np.zeros(3)
         self.ap_dynamic = np.zeros(_NBINS, np.int64)
         self.ap_static = np.zeros(_NBINS, np.int64)
+        # The moving/static split at `threeway_dynamic_mps` of both the labels and the predicted
+        # speed: [labelled moving, predicted moving] counts, index = 2 * label + prediction.
+        self.moving_split = np.zeros(4, np.int64)
 
     # ---- accumulation ------------------------------------------------------------------------
     def add(self, pred_flow: np.ndarray, gt_flow: np.ndarray, class_id: np.ndarray,
@@ -183,6 +186,8 @@ class FlowStats:
         keep = cat >= 0
         self.threeway_count += np.bincount(cat[keep], minlength=3)
         self.threeway_epe += np.bincount(cat[keep], weights=err[keep], minlength=3)
+        pred_moving = np.linalg.norm(pred_flow[:, :2], axis=1) / cfg.period_s >= cfg.threeway_dynamic_mps
+        self.moving_split += np.bincount(2 * moving + pred_moving, minlength=4)
         pred_speed = np.linalg.norm(pred_flow[:, :2], axis=1).astype(np.float16).view(np.uint16)
         self.ap_dynamic += np.bincount(pred_speed[dynamic], minlength=_NBINS)
         self.ap_static += np.bincount(pred_speed[~dynamic], minlength=_NBINS)
@@ -192,7 +197,7 @@ class FlowStats:
         if other.config != self.config:
             raise InputError("cannot merge FlowStats computed with different MetricsConfigs")
         for name in ("bucket_count", "bucket_epe", "bucket_gt", "split_count", "split_epe",
-                     "threeway_count", "threeway_epe", "ap_dynamic", "ap_static"):
+                     "threeway_count", "threeway_epe", "ap_dynamic", "ap_static", "moving_split"):
             getattr(self, name).__iadd__(getattr(other, name))
 
     @property
@@ -301,9 +306,19 @@ class FlowStats:
             }
         return out
 
+    def moving_static(self) -> dict[str, float]:
+        """The moving/static split at `threeway_dynamic_mps` (labels and predicted speed alike):
+        precision and recall of the points called moving, and the share of static points called
+        moving (what a user sees as false motion)."""
+        static_ok, static_moving, moving_missed, moving_ok = self.moving_split.tolist()
+        return {"moving_precision": _ratio(moving_ok, moving_ok + static_moving),
+                "moving_recall": _ratio(moving_ok, moving_ok + moving_missed),
+                "static_called_moving": _ratio(static_moving, static_ok + static_moving)}
+
     def summary(self) -> dict:
         """Every number of this point set as a JSON-ready dict."""
         return {
+            **self.moving_static(),
             "points": self.num_points, "dynamic_points": int(self.split_count[:, 1].sum()),
             "epe": self.epe(), "epe_dynamic": self.epe_dynamic(), "epe_static": self.epe_static(),
             "ap": self.average_precision(), **self.threeway(),

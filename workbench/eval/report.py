@@ -78,8 +78,22 @@ def results_markdown(result: EvalResult) -> str:
                  for m in names]
         lines.append(f"| **all {g}** | {g} | {g0.get('points', 0)} ({g0.get('dynamic_points', 0)}) | "
                      + " | ".join(cells) + " |")
+    lines += _moving_static_markdown(result)
     lines += _objects_markdown(result)
     return "\n".join(lines) + "\n"
+
+
+def _moving_static_markdown(result: EvalResult) -> list[str]:
+    """What a user sees as motion: the points published moving at the 0.5 m/s split."""
+    mps = result.config.metrics.threeway_dynamic_mps
+    lines = ["", f"Moving or static (without road; moving = {mps:g} m/s or more, labels and "
+             f"predicted speed alike):", "",
+             "| Method | Precision | Recall | Static points called moving |", "|---|---:|---:|---:|"]
+    for name, r in result.methods.items():
+        m = r.no_road.moving_static()
+        lines.append(f"| {name} | {_f(m['moving_precision'])} | {_f(m['moving_recall'])} "
+                     f"| {_f(100 * m['static_called_moving'], 2)} % |")
+    return lines
 
 
 def _objects_markdown(result: EvalResult) -> list[str]:

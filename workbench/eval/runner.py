@@ -210,32 +210,48 @@ class _GtStream:
 
 # ---- the model as a method ---------------------------------------------------------------------
 class ModelMethod:
-    """An AMDNet checkpoint streamed with `MotionStream`; the grid's velocity is read back at the
-    points (`cell_values_at`) as annotate publishes them (`workbench.objects.published_grids`:
-    the ground gate, and a sweep without history static). Every sweep of a log is fed, so the
-    state is as in deployment."""
+    """What annotate publishes, as an eval method: its ego motion (`workbench.odometry`,
+    annotate's default `refine`), the network streamed with `MotionStream` (or no network, for
+    `rigid`), and the method's published step (`workbench.methods.MotionCheck`: the ground gate
+    and the history rule; the rigid check for `hybrid` and `rigid`), read back at the points.
+    Every sweep of a log is fed, so the state is as in deployment."""
 
-    def __init__(self, name: str, model, meta: dict | None = None, device: str = "cpu") -> None:
+    def __init__(self, name: str, model, meta: dict | None = None, device: str = "cpu", *,
+                 method=None, ego_motion=None, rigid=None) -> None:
+        from workbench.annotate import AnnotateConfig
+        from workbench.grid import GridConfig
+        from workbench.methods import Method, MotionCheck, StaticStream
         from workbench.model import MotionStream
 
         self.name = name
-        self.meta = dict(meta or {})
-        from workbench.annotate import AnnotateConfig
-
-        self._stream = MotionStream(model, device=device)
+        self._post = AnnotateConfig()  # annotate's object, tracker, ego-motion and rigid settings
+        self.method = Method(method if method is not None else
+                             (Method.AMDNET if model is not None else Method.RIGID))
+        if self.method.uses_network and model is None:
+            raise InputError(f"method {self.method.value} needs a network")
+        self._ego_config = ego_motion if ego_motion is not None else self._post.ego_motion
+        self.meta = {**dict(meta or {}), "method": self.method.value,
+                     "ego_motion": self._ego_config.mode.value}
+        if model is not None and self.method.uses_network:
+            self._stream = MotionStream(model, device=device)
+        else:
+            self._stream = StaticStream(GridConfig())
+        self._check = MotionCheck(self.method, self._stream.grid,
+                                  rigid if rigid is not None else self._post.rigid)
         self._adapter = self._new_adapter()
-        self._post = AnnotateConfig()  # annotate's object and tracker settings
+        self._ego = self._new_ego()
         self._tracker = self._new_tracker()
-        self._last = None  # (sweep, step) of the last predict
+        self._last = None  # (sweep, step, published) of the last predict
         self._cells = None  # its points' flat grid cells
 
     @classmethod
-    def from_checkpoint(cls, name: str, path: str | os.PathLike, device: str = "cpu") -> "ModelMethod":
+    def from_checkpoint(cls, name: str, path: str | os.PathLike, device: str = "cpu",
+                        **kw) -> "ModelMethod":
         from workbench.model import checkpoint_sha256, load_checkpoint
 
         model, meta = load_checkpoint(path, device=device)
         return cls(name, model, {"checkpoint": str(path), "sha256": checkpoint_sha256(path),
-                                 "variant": model.config.variant.value}, device)
+                                 "variant": model.config.variant.value}, device, **kw)
 
     @property
     def grid(self):
@@ -243,44 +259,60 @@ class ModelMethod:
 
     def reset(self) -> None:
         self._stream.reset()
+        self._check.reset()
         self._adapter = self._new_adapter()
+        self._ego = self._new_ego()
         self._tracker = self._new_tracker()
         self._last = None
 
     def _new_tracker(self):
+        from workbench.methods import published_tracker
         from workbench.tracking import Tracker
 
-        return Tracker(self._post.tracker)
+        return Tracker(published_tracker(self.method, self._post.tracker))
+
+    def _new_ego(self):
+        from workbench.odometry import EgoMotion
+
+        return EgoMotion(self._ego_config)
 
     def _new_adapter(self):
         from workbench.inputs import InputAdapter
 
+        if not self.method.uses_network:
+            return lambda sweep: None
         # The same input conventions as annotate (intensity scale, road height), fixed per log.
         return InputAdapter(self._stream.config.point_features)
 
     def predict(self, frame: EvalFrame) -> np.ndarray:
         from workbench.grid import cell_values_at
-        from workbench.objects import point_cell_index, published_grids
+        from workbench.objects import point_cell_index
 
-        sw, grid = frame.sweep, self._stream.grid
+        sw = self._ego.step(frame.sweep)
+        grid = self._stream.grid
         result = self._stream.step(self._adapter(sw), sw.world_from_sensor, int(sw.t_ns))
-        self._last = (sw, result)  # the objects see the model's own grids, as in annotate
         # One cell lookup per point, shared by the ground gate and the objects (as in annotate).
         self._cells = point_cell_index(grid, sw.xyz)
-        gated = published_grids(result, sw.xyz, grid, self._post.objects, self._cells)
-        return cell_values_at(grid, gated.velocity, sw.xyz[:, :2])
+        published = self._check(sw, result, self._post.objects, self._cells)
+        self._last = (sw, result, published)
+        if published.point_velocity is not None:
+            return published.point_velocity
+        return cell_values_at(grid, published.velocity, sw.xyz[:, :2])
 
     def published_objects(self) -> list:
         """The objects annotate would publish for the last predicted sweep (its object
         extraction and tracker, with annotate's default settings). Call it once per sweep, after
         `predict`, for every sweep: the tracker needs them all."""
+        from workbench.methods import Method
         from workbench.objects import published_objects
 
         if self._last is None:
             raise InputError("published_objects() before predict()")
-        sweep, step = self._last
+        sweep, step, published = self._last
         self._last = None
-        return published_objects(step, sweep, self._stream.grid, self._post.objects, self._tracker,
+        # As in annotate: the network alone clusters its own grids, the checked methods theirs.
+        return published_objects(step if self.method is Method.AMDNET else published, sweep,
+                                 self._stream.grid, self._post.objects, self._tracker,
                                  self._cells)
 
 
@@ -397,9 +429,12 @@ def _in_region(objects, metrics: MetricsConfig) -> SweepObjects:
 
 
 def build_methods(weights: dict[str, str | os.PathLike] | None = None,
-                  baselines: Sequence[str] = ("zero", "icp-global", "icp-pointwise", "oracle"),
-                  *, device: str = "cpu", oracle_grid=None) -> list[Method]:
+                  baselines: Sequence[str] = ("zero", "icp-global", "icp-pointwise", "oracle",
+                                              "rigid"),
+                  *, device: str = "cpu", oracle_grid=None, hybrid: bool = True) -> list[Method]:
     """Checkpoints (name -> path, in order) then the named baselines, as `evaluate`'s methods.
+    `hybrid`: also the first checkpoint with the rigid check (annotate's default method), named
+    "NAME + rigid check". The baseline "rigid" is the rigid-motion method alone.
 
     The oracle uses `oracle_grid`, else the first checkpoint's grid, else the default grid."""
     from workbench.eval.baselines import make_baseline
@@ -409,7 +444,14 @@ def build_methods(weights: dict[str, str | os.PathLike] | None = None,
                              for name, path in (weights or {}).items()]
     if oracle_grid is None:
         oracle_grid = methods[0].grid if methods else GridConfig()
-    methods += [make_baseline(b, grid=oracle_grid) for b in baselines]
+    if hybrid and weights:  # annotate's default: the first checkpoint with the rigid check
+        name, path = next(iter(weights.items()))
+        methods.append(ModelMethod.from_checkpoint(f"{name} + rigid check", path, device,
+                                                   method="hybrid"))
+    for b in baselines:
+        # The rigid-motion method is a baseline of its own (ICP-Flow-style, no network).
+        methods.append(ModelMethod("rigid", None) if b == "rigid"
+                       else make_baseline(b, grid=oracle_grid))
     return methods
 
 

@@ -1,0 +1,294 @@
+"""Training-free rigid motion: clusters of two ego-compensated sweeps, each fitted by a rigid motion.
+
+An ICP-Flow-style method (Lin & Caesar, CVPR 2024), used two ways (`workbench.methods`):
+- `rigid`: every non-ground cluster is checked; it is the whole method (no network).
+- `hybrid`: the network proposes (clusters holding its moving cells), this check disposes: a
+  cluster that fits zero motion about as well as a motion is published static, and one that fits
+  its own rigid motion gets that motion's velocity, more exact than the grid's.
+
+The steps, for the current sweep C and the previous one P moved into C's frame with the refined
+ego motion (`workbench.odometry`), both in the current sensor frame:
+1. Ground: the height of every point above a local ground estimate, the lowest return of each
+   `ground_cell_m` block and its 3 x 3 neighbourhood (both sweeps together; the same rule as the
+   ground gate, `workbench.ground`). Points `ground_clearance_m` or more above it, up to
+   `max_height_m`, within the grid's extent and beyond `min_range_m`, are the movers' candidates.
+2. Clusters: 8-connected components of the BEV cells (the grid's `cell_m`) that hold such points
+   of either sweep. A cluster smaller than `min_points` in either sweep, longer than
+   `max_extent_m`, or not touching the ground (its lowest point more than `max_bottom_m` up:
+   canopy, signs) stays static.
+3. A cluster whose current points already lie close to the previous sweep's (median nearest
+   distance below `still_m`) is static without a fit.
+4. The fit: translations voted by a 2-D histogram of point displacements (`vote_bin_m` bins,
+   up to `max_speed_mps` x dt), the peak refined by point-to-point ICP (`small_gicp`); in
+   `hybrid` the network's mean velocity is a second hypothesis. The score of a motion is the
+   mean nearest distance of the cluster's current points to its moved previous points, capped at
+   `score_cap_m`.
+5. Accepted only when the motion clearly beats zero motion: score(T) <= `accept_ratio` x
+   score(0) and score(0) - score(T) >= `accept_margin_m`, a yaw below `max_yaw_deg` a sweep, and
+   a speed of at least `min_speed_mps`.
+
+Outputs are per point (the cluster's rigid flow over dt, as a velocity), so a static wall beside
+a mover stays static although it shares the mover's grid cells.
+
+Convention: `curr_from_prev` 4x4 float64 maps previous-sensor-frame points into the current one;
+velocities are (vx, vy) m/s over the ground in the current sensor axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from workbench.errors import ConfigError
+from workbench.grid import GridConfig
+
+__all__ = ["RigidConfig", "RigidResult", "height_above_ground", "rigid_motion"]
+
+
+@dataclass(frozen=True)
+class RigidConfig:
+    ground_cell_m: float = 1.0
+    ground_clearance_m: float = 0.3
+    max_height_m: float = 3.0  # above the local ground: canopy over the road is left out
+    min_range_m: float = 2.5  # the ego's own body
+    min_points: int = 10
+    max_extent_m: float = 20.0
+    max_bottom_m: float = 0.8
+    still_m: float = 0.25  # a cluster with fewer than `still_fraction` of its points farther
+    still_fraction: float = 0.05  # than this from the previous sweep is still (no fit)
+    inlier_m: float = 0.15  # a current point within this of a moved previous point is explained
+    vote_points: int = 200
+    vote_bin_m: float = 0.1
+    max_speed_mps: float = 40.0
+    icp_max_correspondence_m: float = 0.5
+    score_cap_m: float = 0.5
+    accept_ratio: float = 0.8  # mean distance: score(T) <= accept_ratio * score(0)
+    accept_gain: float = 0.15  # explained share: inliers(T) - inliers(0) >= accept_gain
+    min_inliers: float = 0.6  # explained share at T
+    # A cluster the network proposed (hybrid) needs less: its motion must explain the cluster
+    # better than zero motion does, by these margins (a mover sliding along its own side, or a
+    # slow one, beats zero motion only at its ends).
+    proposal_ratio: float = 0.95
+    proposal_gain: float = 0.02
+    proposal_min_inliers: float = 0.3
+    proposal_prob: float = 0.3  # the network's dynamic probability that makes a point a proposal
+    max_yaw_deg: float = 15.0
+    min_speed_mps: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("ground_cell_m", "max_height_m", "max_extent_m", "vote_bin_m",
+                     "max_speed_mps", "icp_max_correspondence_m", "score_cap_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.accept_ratio <= 1 or not 0 <= self.accept_gain <= 1:
+            raise ConfigError(f"accept_ratio must be in (0, 1], got {self.accept_ratio}")
+        if self.min_points < 3:
+            raise ConfigError(f"min_points must be >= 3, got {self.min_points}")
+
+
+class RigidResult(NamedTuple):
+    """`point_velocity` (N, 2) float32 m/s of the current sweep's points, `point_dynamic` (N,)
+    bool (an accepted motion of at least `min_speed_mps`); `clusters` checked, `fitted` (fits
+    run), `accepted` (clusters published moving)."""
+
+    point_velocity: np.ndarray
+    point_dynamic: np.ndarray
+    clusters: int
+    fitted: int
+    accepted: int
+
+
+def height_above_ground(xy: np.ndarray, z: np.ndarray, cell_m: float = 1.0) -> np.ndarray:
+    """(N,) height of each point above the local ground: the lowest z of its `cell_m` block's
+    3 x 3 neighbourhood of blocks (a block that saw only a roof borrows the road beside it)."""
+    if len(z) == 0:
+        return np.zeros(0, np.float32)
+    ij = np.floor(np.asarray(xy, np.float64) / cell_m).astype(np.int64)
+    lo = ij.min(axis=0) - 1
+    ij -= lo
+    h, w = ij.max(axis=0) + 2
+    flat = ij[:, 0] * w + ij[:, 1]
+    low = np.full(h * w, np.inf, np.float32)
+    np.minimum.at(low, flat, np.asarray(z, np.float32))
+    ground = ndimage.minimum_filter(low.reshape(h, w), size=3, mode="nearest").ravel()
+    return np.asarray(z, np.float32) - ground[flat]
+
+
+def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.ndarray,
+                 dt_s: float, grid: GridConfig, config: RigidConfig = RigidConfig(), *,
+                 candidates: np.ndarray | None = None,
+                 proposed_velocity: np.ndarray | None = None) -> RigidResult:
+    """The rigid motion of each non-ground cluster of the current sweep (module docstring).
+
+    `curr_xyz` (N, 3) and `prev_xyz` (M, 3) in their own sensor frames; `dt_s` the time between
+    them. `candidates` (N,) bool: only clusters holding at least a third of their current points
+    there, or 5 of them, are proposed (hybrid): they skip the "still" test, are accepted by the
+    `proposal_*` margins and have the network's velocity `proposed_velocity` (N, 2) at their
+    points as a second hypothesis; every other cluster is checked as without a network."""
+    curr_xyz = np.asarray(curr_xyz, np.float32)[:, :3]
+    n = len(curr_xyz)
+    velocity = np.zeros((n, 2), np.float32)
+    dynamic = np.zeros(n, bool)
+    if dt_s <= 0 or n == 0 or len(prev_xyz) == 0:
+        return RigidResult(velocity, dynamic, 0, 0, 0)
+    c = config
+    prev = _transform(np.asarray(prev_xyz, np.float64)[:, :3], curr_from_prev).astype(np.float32)
+
+    both = np.concatenate([curr_xyz, prev])
+    height = height_above_ground(both[:, :2], both[:, 2], c.ground_cell_m)
+    r2 = np.einsum("ij,ij->i", both[:, :2], both[:, :2])
+    col = np.floor((both[:, 0] - grid.x_min_m) / grid.cell_m).astype(np.int64)
+    row = np.floor((both[:, 1] - grid.y_min_m) / grid.cell_m).astype(np.int64)
+    H, W = grid.shape
+    keep = ((height >= c.ground_clearance_m) & (height <= c.max_height_m)
+            & (r2 >= c.min_range_m ** 2) & (col >= 0) & (col < W) & (row >= 0) & (row < H))
+    occupied = np.zeros((H, W), bool)
+    occupied[row[keep], col[keep]] = True
+    labels, count = ndimage.label(occupied, structure=np.ones((3, 3), bool))
+    point_label = np.where(keep, labels[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)], 0)
+    cur_label, prev_label = point_label[:n], point_label[n:]
+    cur_h = height[:n]
+
+    # Clusters as slices of one sort.
+    cur_order = np.argsort(cur_label, kind="stable")
+    cur_starts = np.searchsorted(cur_label[cur_order], np.arange(count + 2))
+    prev_order = np.argsort(prev_label, kind="stable")
+    prev_starts = np.searchsorted(prev_label[prev_order], np.arange(count + 2))
+    n_cur = np.diff(cur_starts)[: count + 1]
+    n_prev = np.diff(prev_starts)[: count + 1]
+    ids = np.flatnonzero((n_cur >= c.min_points) & (n_prev >= c.min_points))
+    ids = ids[ids > 0]
+    proposed_ids = np.zeros(count + 1, bool)
+    if candidates is not None:
+        cand = np.bincount(cur_label, weights=np.asarray(candidates, bool), minlength=count + 1)
+        proposed_ids[ids] = (cand[ids] >= 5) | (cand[ids] >= n_cur[ids] / 3)
+    if len(ids) == 0:
+        return RigidResult(velocity, dynamic, 0, 0, 0)
+
+    # One nearest-neighbour query of every candidate cluster's current points against the
+    # previous sweep's non-ground points: the quick "already still" test.
+    prev_keep = prev_label > 0
+    tree = cKDTree(prev[prev_keep])
+    rng = np.random.default_rng(c.seed)
+    fitted = accepted = 0
+    max_shift = c.max_speed_mps * dt_s
+    for k in ids:
+        ci = cur_order[cur_starts[k]:cur_starts[k + 1]]
+        pi = prev_order[prev_starts[k]:prev_starts[k + 1]]
+        cp, pp = curr_xyz[ci], prev[pi]
+        ext = cp[:, :2].max(axis=0) - cp[:, :2].min(axis=0)
+        if float(np.hypot(*ext)) > c.max_extent_m or float(cur_h[ci].min()) > c.max_bottom_m:
+            continue
+        probe = cp if len(cp) <= 400 else cp[rng.choice(len(cp), 400, replace=False)]
+        d0, _ = tree.query(probe, k=1, distance_upper_bound=c.score_cap_m)
+        proposed = bool(proposed_ids[k])
+        if not proposed and float(np.mean(d0 > c.still_m)) < c.still_fraction:
+            continue
+        fitted += 1
+        hyps = [_vote(cp, pp, c, max_shift, rng)]
+        if proposed and proposed_velocity is not None:
+            v_net = np.asarray(proposed_velocity, np.float64)[ci].mean(axis=0)
+            hyps.append(np.array([v_net[0] * dt_s, v_net[1] * dt_s, 0.0]))
+        pp_tree = cKDTree(pp)
+        score0, in0 = _score(cp, pp_tree, np.eye(4), c)
+        best, best_score, best_in = None, np.inf, 0.0
+        for t in hyps:
+            if t is None or not np.all(np.isfinite(t)):
+                continue
+            for T in (_planar(0.0, t), _icp(cp, pp, t, c)):
+                s, inl = _score(cp, pp_tree, T, c)
+                if s < best_score:
+                    best, best_score, best_in = T, s, inl
+        if best is None:
+            continue
+        yaw = np.degrees(abs(np.arctan2(best[1, 0], best[0, 0])))
+        ratio, gain, least = ((c.proposal_ratio, c.proposal_gain, c.proposal_min_inliers)
+                              if proposed else (c.accept_ratio, c.accept_gain, c.min_inliers))
+        if not (best_score <= ratio * score0 and best_in - in0 >= gain and best_in >= least
+                and yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift):
+            continue
+        # Where each current point was one sweep ago under the cluster's motion: flow / dt.
+        back = _transform(cp.astype(np.float64), np.linalg.inv(best))
+        v = ((cp[:, :2] - back[:, :2]) / dt_s).astype(np.float32)
+        if float(np.hypot(*v.mean(axis=0))) < c.min_speed_mps:
+            continue
+        accepted += 1
+        velocity[ci] = v
+        dynamic[ci] = True
+    return RigidResult(velocity, dynamic, len(ids), fitted, accepted)
+
+
+def _transform(xyz: np.ndarray, m: np.ndarray) -> np.ndarray:
+    return xyz @ m[:3, :3].T + m[:3, 3]
+
+
+def _vote(cp: np.ndarray, pp: np.ndarray, c: RigidConfig, max_shift: float,
+          rng: np.random.Generator) -> np.ndarray | None:
+    """The xy translation most point pairs agree on: the peak of the 2-D histogram of every
+    displacement from a sample of previous points to a sample of current ones, then the mean
+    displacement of the pairs in the peak's 3 x 3 bins (sub-bin precision). (3,) or None."""
+    a = cp if len(cp) <= c.vote_points else cp[rng.choice(len(cp), c.vote_points, replace=False)]
+    b = pp if len(pp) <= c.vote_points else pp[rng.choice(len(pp), c.vote_points, replace=False)]
+    d = (a[None, :, :2] - b[:, None, :2]).reshape(-1, 2)  # (Nb * Na, 2)
+    d = d[np.abs(d).max(axis=1) <= max_shift]
+    if len(d) == 0:
+        return None
+    nb = int(np.ceil(max_shift / c.vote_bin_m))
+    ij = np.floor(d / c.vote_bin_m).astype(np.int64) + nb
+    side = 2 * nb + 1
+    ij = np.clip(ij, 0, side - 1)
+    hist = np.bincount(ij[:, 0] * side + ij[:, 1], minlength=side * side).reshape(side, side)
+    hist = ndimage.uniform_filter(hist.astype(np.float32), size=3, mode="constant")
+    pi, pj = np.unravel_index(int(np.argmax(hist)), hist.shape)
+    near = (np.abs(ij[:, 0] - pi) <= 1) & (np.abs(ij[:, 1] - pj) <= 1)
+    t = d[near].mean(axis=0)
+    return np.array([t[0], t[1], 0.0])
+
+
+def _icp(cp: np.ndarray, pp: np.ndarray, t: np.ndarray, c: RigidConfig) -> np.ndarray:
+    """Point-to-point ICP of the cluster's previous points onto its current ones from the
+    translation `t`; the result keeps only yaw and the planar shift (a mover turns about z and
+    keeps its height). Clusters of fewer than `_ICP_MIN_POINTS` voxels, and a result that
+    wanders more than `icp_max_correspondence_m` from `t`, keep `t`."""
+    import small_gicp
+
+    init = np.eye(4)
+    init[:3, 3] = t
+    target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64), 0.1)
+    source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64), 0.1)
+    if min(target.size(), source.size()) < _ICP_MIN_POINTS:
+        return init
+    res = small_gicp.align(target, source, small_gicp.KdTree(target), init,
+                           registration_type="ICP",
+                           max_correspondence_distance=c.icp_max_correspondence_m,
+                           num_threads=1, max_iterations=20)
+    T = np.asarray(res.T_target_source)
+    if not np.all(np.isfinite(T)) or \
+            np.linalg.norm(T[:2, 3] - init[:2, 3]) > c.icp_max_correspondence_m:
+        return init
+    return _planar(float(np.arctan2(T[1, 0], T[0, 0])), T[:2, 3])
+
+
+def _planar(yaw: float, t_xy) -> np.ndarray:
+    """4x4: a rotation by `yaw` about z, then the shift (tx, ty, 0)."""
+    out = np.eye(4)
+    out[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    out[:2, 3] = np.asarray(t_xy)[:2]
+    return out
+
+
+_ICP_MIN_POINTS = 30  # small_gicp warns on (and cannot constrain) smaller clouds
+
+
+def _score(cp: np.ndarray, pp_tree: cKDTree, T: np.ndarray, c: RigidConfig) -> tuple[float, float]:
+    """How well the motion T explains the cluster: the mean distance, capped at `score_cap_m`,
+    from each current point to the nearest previous point moved by T (T maps previous points
+    forward, so current points are moved back by T^-1), and the share within `inlier_m`."""
+    back = _transform(cp.astype(np.float64), np.linalg.inv(T))
+    d, _ = pp_tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
+    return float(np.minimum(d, c.score_cap_m).mean()), float(np.mean(d <= c.inlier_m))
