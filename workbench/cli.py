@@ -494,13 +494,13 @@ def batch_cmd(
         return batch_status_cmd(srcs[1] if len(srcs) == 2 else _fail(ValueError(
             "usage: workbench batch status DIR")), state_dir=state_dir, rebuild=False,
             as_json=json_report)
+    if out is None:
+        _fail(ConfigError("missing option --out DIR: the output folder (local or s3://)"))
     from workbench.annotate import AnnotateConfig
     from workbench.batch import BatchConfig, EngineKind, run_batch
     from workbench.batch.display import batch_progress, print_report
     from workbench.outputs import Encoding
 
-    if out is None:
-        _fail(ConfigError("missing option --out DIR: the output folder (local or s3://)"))
     try:
         kind, enc = EngineKind(engine), Encoding(encoding)
     except ValueError:

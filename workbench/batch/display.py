@@ -67,20 +67,22 @@ def print_report(report) -> None:
     console = Console()
     if report.dry_run:
         table = Table(title=f"dry run: {report.total} logs -> {report.out}")
-        _input_column(table)
-        for col in ("key", "output", "action", "ledger status"):
-            table.add_column(col)
         names = _short_names(j["input"] for j in report.jobs)
+        _input_column(table)
+        table.add_column("key")
+        table.add_column("output", overflow="fold")
+        for col in ("action", "ledger status"):
+            table.add_column(col)
         for j in report.jobs:
             table.add_row(names[j["input"]], j["key"], j["output"], j["action"], j["status"])
         console.print(table)
         _print_unreadable(console, report)
         return
     table = Table(title=f"batch -> {report.out}")
+    names = _short_names(j["input"] for j in report.jobs)
     _input_column(table)
     for col in ("status", "attempts", "sweeps", "error"):
         table.add_column(col)
-    names = _short_names(j["input"] for j in report.jobs)
     for j in report.jobs:
         err = f"{j['error_class']}: {j['error'].strip().splitlines()[-1] if j['error'] else ''}" \
             if j["error_class"] else ""
@@ -104,9 +106,9 @@ def _print_unreadable(console: Console, report) -> None:
                       f"serves both")
     if report.unreadable:
         table = Table(title="unreadable inputs (no job: could not be read to hash them)")
+        names = _short_names(u["input"] for u in report.unreadable)
         _input_column(table)
         table.add_column("error")
-        names = _short_names(u["input"] for u in report.unreadable)
         for u in report.unreadable:
             table.add_row(names[u["input"]], u["error"][:120])
         console.print(table)
@@ -124,10 +126,10 @@ def print_status(status) -> None:
     console.print(f"{status.sweeps} sweeps annotated; ledger {status.ledger}")
     if status.problems:
         probs = Table(title="failed and quarantined")
+        names = _short_names(p["input"] for p in status.problems)
         _input_column(probs)
         for col in ("status", "attempts", "error"):
             probs.add_column(col)
-        names = _short_names(p["input"] for p in status.problems)
         for p in status.problems:
             probs.add_row(names[p["input"]], p["status"], str(p["attempts"]),
                           f"{p['error_class']}: {' '.join(p['error'])}"[:120])
