@@ -31,6 +31,8 @@ from workbench import cli
 from workbench.annotate import AnnotateConfig, annotate_log
 from workbench.errors import NotMcapError, OutputExistsError, SourceNotFoundError
 from workbench.model import AMDNet, checkpoint_sha256, default_weights_path, save_checkpoint
+from workbench.methods import Method
+from workbench.odometry import EgoMotionConfig, PoseMode
 from workbench.outputs import Encoding
 
 T0 = 1_700_000_000_000_000_000
@@ -179,7 +181,9 @@ def test_motion_channels_decode_to_the_frame_results(tmp_path):
 
     src = _drive_log(tmp_path / "in.mcap")
     weights = _checkpoint(tmp_path, moving=True)
-    summary, frames = _annotate(src, weights)
+    # The network alone: the rigid check of the default method would (rightly) find the
+    # synthetic wall still, and there would be no objects to compare.
+    summary, frames = _annotate(src, weights, config=AnnotateConfig(method=Method.AMDNET))
     out = _decoded(tmp_path / "in.motion.mcap", DecoderFactory())
     assert all(len(out[t]) == len(frames) == 8 for t in MOTION)
     assert sum(len(f.objects) for _, f in frames) > 0 and summary.tracks >= 1
@@ -234,7 +238,8 @@ def test_ros2_encoding_decodes_with_mcap_ros2(tmp_path):
 
     src = _drive_log(tmp_path / "in.mcap", n_sweeps=5)
     summary, frames = _annotate(src, _checkpoint(tmp_path, moving=True),
-                                config=AnnotateConfig(encoding=Encoding.ROS2))
+                                config=AnnotateConfig(encoding=Encoding.ROS2,
+                                                      method=Method.AMDNET))
     out = _decoded(tmp_path / "in.motion.mcap", DecoderFactory())
     assert sum(len(f.objects) for _, f in frames) > 0
     for sweep, frame in frames:
@@ -481,16 +486,24 @@ def test_existing_output_needs_force(tmp_path):
     assert out.read_bytes()[:8] == b"\x89MCAP0\r\n"
 
 
-def test_log_without_poses_fails_unless_no_ego_motion(tmp_path):
-    """No pose source: a clear error naming what was expected; --no-ego-motion annotates it."""
+def test_log_without_poses_fails_only_when_the_logged_poses_are_asked_for(tmp_path):
+    """No pose source: LiDAR odometry with a warning by default; with --ego-motion logged a
+    clear error naming what was expected; --no-ego-motion annotates it with identity poses."""
     src = _drive_log(tmp_path / "in.mcap", n_sweeps=3, poses=False)
     weights = _checkpoint(tmp_path)
     with pytest.raises(SourceNotFoundError, match="no pose source"):
-        annotate_log(src, weights=weights)
+        annotate_log(src, weights=weights,
+                     config=AnnotateConfig(ego_motion=EgoMotionConfig(mode=PoseMode.LOGGED)))
     assert not (tmp_path / "in.motion.mcap").exists()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        summary = annotate_log(src, weights=weights, config=AnnotateConfig(no_ego_motion=True))
+        summary = annotate_log(src, weights=weights, overwrite=True)
+    assert summary.sweeps == 3 and summary.pose_health["mode"] == "lidar"
+    assert any("LiDAR odometry" in str(w.message) for w in caught)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = annotate_log(src, weights=weights, config=AnnotateConfig(no_ego_motion=True),
+                               overwrite=True)
     assert summary.sweeps == 3
     assert any("identity pose" in str(w.message) for w in caught)
 
