@@ -67,7 +67,7 @@ class EgoMotionConfig:
     min_inlier_fraction: float = 0.3
     max_jump_m: float = 1.5  # between the guess and the result, per sweep
     max_jump_deg: float = 5.0
-    min_degeneracy_ratio: float = 1e-3
+    min_degeneracy_ratio: float = 0.01  # a street gives ~0.05, an endless corridor ~0.0025
     health_warn_mps: float = 0.5  # the median disagreement above which the log's poses are suspect
     threads: int = 1
 
