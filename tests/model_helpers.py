@@ -13,10 +13,10 @@ SMALL_GRID = GridConfig.square(3.2)  # 32 x 32 cells, the default 10 z layers
 
 
 def small_config(variant: Variant = Variant.RNN, **kw) -> ModelConfig:
-    widths = dict(vfe_channels=(8, 8), bev_channels=8, hidden_channels=8, backbone_width=8,
-                  fpn_channels=8, head_channels=8, num_sweeps=3)
+    widths = dict(grid=SMALL_GRID, vfe_channels=(8, 8), bev_channels=8, hidden_channels=8,
+                  backbone_width=8, fpn_channels=8, head_channels=8, num_sweeps=3)
     widths.update(kw)
-    return ModelConfig(variant=variant, grid=SMALL_GRID, **widths)
+    return ModelConfig(variant=variant, **widths)
 
 
 def small_model(variant: Variant = Variant.RNN, seed: int = 0, **kw) -> AMDNet:
