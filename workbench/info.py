@@ -78,6 +78,9 @@ class LogInfo:
     pose_sources: tuple[str, ...]  # `PoseSource.describe()` of each candidate
     health: LogHealth
     input_format: str = "mcap"  # or "rosbag2", "ros1 bag": converted to MCAP for reading
+    # The logged ego motion against the scans' own over the sampled sweeps
+    # (`workbench.odometry.PoseHealth.to_dict()` plus its `text`), or None with a `text` only.
+    pose_health: dict | None = None
 
     @property
     def duration_s(self) -> float:
@@ -145,7 +148,29 @@ def _describe(path: Path, source: McapSource, sample_sweeps: int, full_check: bo
         undecodable_lidar=tuple(f"{c.topic} ({c.schema_name})" for c in cands.undecodable),
         pose_sources=tuple(p.describe() for p in cands.poses),
         health=source.health, input_format=source.input_format,
+        pose_health=_pose_health(source, sample_sweeps) if cands.lidar and cands.poses else None,
     )
+
+
+def _pose_health(source: McapSource, n: int) -> dict:
+    """Register the first `n` sweeps to each other from their logged motion (annotate's
+    default `--ego-motion refine`) and say how far the log's poses are from the scans'."""
+    import warnings
+
+    from readers import MissingPose, open_log
+    from workbench.errors import WorkbenchError
+    from workbench.odometry import EgoMotion
+
+    try:
+        log = open_log(source, untwist=True, on_missing_pose=MissingPose.SKIP)
+        ego = EgoMotion()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the fallbacks are counted in the health
+            for sweep in itertools.islice(log.sweeps(), n):
+                ego.step(sweep)
+    except WorkbenchError as e:
+        return {"text": f"not checked: {e}"}
+    return {**ego.health.to_dict(), "text": ego.health.describe()}
 
 
 def _size_on_disk(path: Path) -> int:
@@ -185,6 +210,7 @@ def _per_point_time(fields: tuple[str, ...]) -> str:
 def render(info: LogInfo, console=None) -> None:
     """Print `info` as rich tables on `console` (stdout by default)."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = console or Console()
@@ -226,6 +252,9 @@ def render(info: LogInfo, console=None) -> None:
     for u in info.undecodable_lidar:
         console.print(f"[yellow]point-cloud topic without a decoder: {u}[/]")
     console.print("Pose sources: " + ("; ".join(info.pose_sources) or "[yellow]none[/]"))
+    if info.pose_health is not None:
+        colour = "yellow" if info.pose_health.get("suspect") else "green"
+        console.print(f"Pose health: [{colour}]{escape(info.pose_health['text'])}[/]")
     colour = "green" if info.health.ok and not info.health.time_backwards else "red"
     console.print("[bold]Health:[/bold]")
     for line in info.health.describe():

@@ -94,7 +94,7 @@ class ObjectConfig:
     min_body_points: int = 3
     body_clearance_m: float = 0.2
     ground_gate_m: float = 0.1
-    min_history: int = 1
+    min_history: int = 2  # the second sweep too: 14-26 % of its points were called moving on real logs
     default_height_m: float = 1.5
     default_bottom_z_m: float = -1.8
     min_height_m: float = 0.2

@@ -111,7 +111,7 @@ class PoseHealth:
         parts = [f"ego motion {self.mode}"]
         if m is not None:
             parts.append(f"logged vs scans median {m:.2f} m/s over {len(self.disagreement_mps)} "
-                         f"pairs" + (" (the log's poses disagree with its scans)" if self.suspect
+                         f"pair{"s" if len(self.disagreement_mps) != 1 else ""}" + (" (the log's poses disagree with its scans)" if self.suspect
                                      else ""))
         if self.fallbacks:
             parts.append("fell back to the " + ("logged pose" if self.mode != "lidar" else
