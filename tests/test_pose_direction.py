@@ -184,15 +184,23 @@ def test_stream_keeps_a_static_world_in_place_as_the_batch_forward_does(variant)
 
 
 def test_shipped_weights_beat_zero_motion_on_a_simulated_drive(tmp_path):
-    """The shipped weights, streamed over one second of a simulated drive, beat zero motion on EPE-dynamic."""
+    """The shipped weights, streamed over one second of a simulated drive, beat zero motion on
+    EPE-dynamic, alone and as the default method (with the rigid check)."""
     log = tmp_path / "drive.mcap"
     sim.simulate_log(sim.preset_config("benchmark", seed=1, duration_s=1.0,
                                        sensor=sim.sensor_preset("vlp32c", columns=900)), log)
     poses = np.stack([s.world_from_sensor for s in open_log(log).sweeps()])
     assert (np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) > 0.8).all()  # it drives, no stop
     assert abs(abs(yaw_of(poses[0])) - math.pi / 2) < 0.1  # along the world's y axis: no shortcut
-    methods = [ModelMethod.from_checkpoint("amdnet", default_weights_path()), make_baseline("zero")]
+    methods = [ModelMethod.from_checkpoint("amdnet", default_weights_path(), method="amdnet"),
+               ModelMethod.from_checkpoint("hybrid", default_weights_path(), method="hybrid"),
+               make_baseline("zero")]
     result = evaluate([log], methods, EvalConfig(objects=None))
-    model, zero = result.methods["amdnet"].all, result.methods["zero"].all
+    zero = result.methods["zero"].all
     assert zero.split_count[:, 1].sum() > 100  # enough moving points to score
-    assert model.epe_dynamic() < 0.8 * zero.epe_dynamic(), (model.epe_dynamic(), zero.epe_dynamic())
+    # The network alone by a fifth; annotate's default method (the network checked by the rigid
+    # fit, which drops sparse VLP-32C clusters it cannot fit: 0.45 against 0.56 today) by a tenth.
+    for name, bound in (("amdnet", 0.8), ("hybrid", 0.9)):
+        model = result.methods[name].all
+        assert model.epe_dynamic() < bound * zero.epe_dynamic(), (name, model.epe_dynamic(),
+                                                                    zero.epe_dynamic())

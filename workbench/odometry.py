@@ -110,9 +110,9 @@ class PoseHealth:
         m = self.median_disagreement_mps
         parts = [f"ego motion {self.mode}"]
         if m is not None:
-            parts.append(f"logged vs scans median {m:.2f} m/s over {len(self.disagreement_mps)} "
-                         f"pair{"s" if len(self.disagreement_mps) != 1 else ""}" + (" (the log's poses disagree with its scans)" if self.suspect
-                                     else ""))
+            n = len(self.disagreement_mps)
+            parts.append(f"logged vs scans median {m:.2f} m/s over {n} pair{'s' if n != 1 else ''}"
+                         + (" (the log's poses disagree with its scans)" if self.suspect else ""))
         if self.fallbacks:
             parts.append("fell back to the " + ("logged pose" if self.mode != "lidar" else
                                                 "constant-velocity guess")
