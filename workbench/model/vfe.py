@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from workbench.grid import GridConfig
@@ -11,9 +12,16 @@ from workbench.model.voxelize import Voxels
 __all__ = ["VFELayer", "VoxelFeatureEncoder", "ColumnSquash", "BevEncoder"]
 
 
-def _voxel_max(x: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int) -> torch.Tensor:
-    """(N, C) per-point features -> (M, C) per-voxel max (every voxel has >= 1 point)."""
+def _voxel_max(x: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int,
+               counts: torch.Tensor | None = None) -> torch.Tensor:
+    """(N, C) per-point features -> (M, C) per-voxel max (every voxel has >= 1 point).
+
+    With `counts` (M,) the rows are sorted by voxel (`Voxels.order`), `counts[v]` of them per
+    voxel v, and the max is a segment reduction over contiguous rows (no scatter).
+    """
     N, C = x.shape
+    if counts is not None and N > 0:  # segment_reduce refuses empty input
+        return torch.segment_reduce(x, "max", lengths=counts, axis=0)
     out = x.new_full((num_voxels, C), float("-inf"))
     index = point_voxel.unsqueeze(1).expand(N, C)
     return out.scatter_reduce(0, index, x, reduce="amax", include_self=True)
@@ -34,10 +42,37 @@ class VFELayer(nn.Module):
         return torch.cat([f, pooled[point_voxel]], dim=1)  # (N, C)
 
 
+def _narrow_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """F.linear for many rows and a few outputs (N, C_in) -> (N, C_out): computed as the
+    (C_out, N) product and transposed back, since CPU GEMMs are several times slower when the
+    output has under 16 columns."""
+    return torch.addmm(bias[:, None], weight, x.t()).t().contiguous()  # (N, C_out)
+
+
+def _affine(linear: nn.Linear, norm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """An eval-mode Linear followed by its norm (BatchNorm with running statistics, or Identity once
+    folded) as one affine map: weight (C_out, C_in), bias (C_out,)."""
+    weight = linear.weight
+    bias = linear.bias if linear.bias is not None else weight.new_zeros(weight.shape[0])
+    if isinstance(norm, nn.BatchNorm1d):
+        scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)  # (C_out,)
+        weight, bias = weight * scale[:, None], (bias - norm.running_mean) * scale + norm.bias
+    else:
+        assert isinstance(norm, nn.Identity), type(norm)
+    return weight, bias
+
+
 class VoxelFeatureEncoder(nn.Module):
     """Stacked VFE layers, a last pointwise Linear + BN + ReLU, then a max-pool per voxel.
 
     `channels` = (c_1, ..., c_L): VFE layers of widths c_1..c_{L-1}, then the last linear to c_L.
+
+    In eval mode the same map is computed without building the (N, c) concatenations. A layer's
+    input is [f, pooled[voxel]], so its linear is W_a f + (W_b pooled)[voxel]: the second term is
+    computed once per voxel and gathered. The last layer needs no per-point output at all: with
+    a per-voxel constant c and a monotone ReLU, max_n relu(a_n + c) = relu(max_n a_n + c), which
+    holds in floating point too (rounding is monotone), so only the max of W_a f is taken over
+    the points. Training mode runs the layers as written (BatchNorm needs the per-point batch).
     """
 
     def __init__(self, in_channels: int, channels: tuple[int, ...]):
@@ -51,13 +86,42 @@ class VoxelFeatureEncoder(nn.Module):
         self.last_norm = nn.BatchNorm1d(channels[-1])
         self.out_channels = channels[-1]
 
-    def forward(self, features: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int) -> torch.Tensor:
-        """(N, F) point features -> (M, C) voxel features."""
+    def forward(self, features: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int,
+                counts: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, F) point features -> (M, C) voxel features. `counts` (M,): the rows are sorted by
+        voxel with that many per voxel (see `_voxel_max`; eval mode only)."""
+        if not self.training:
+            return self._forward_eval(features, point_voxel, num_voxels, counts)
+        assert counts is None, "training takes the points in any order"
         x = features
         for layer in self.layers:
             x = layer(x, point_voxel, num_voxels)
         x = torch.relu(self.last_norm(self.last(x)))  # (N, C)
         return _voxel_max(x, point_voxel, num_voxels)
+
+    def _forward_eval(self, features: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int,
+                      counts: torch.Tensor | None) -> torch.Tensor:
+        point, voxel = features, None  # the layer input is [point, voxel[point_voxel]]
+        for layer in self.layers:
+            weight, bias = _affine(layer.linear, layer.norm)
+            point = torch.relu(self._split_linear(point, voxel, point_voxel, weight, bias))  # (N, C/2)
+            voxel = _voxel_max(point, point_voxel, num_voxels, counts)  # (M, C/2)
+        weight, bias = _affine(self.last, self.last_norm)
+        c = point.shape[1]
+        pooled = _voxel_max(F.linear(point, weight[:, :c].contiguous()), point_voxel, num_voxels, counts)  # (M, C)
+        if voxel is not None:
+            pooled = torch.addmm(pooled, voxel, weight[:, c:].t())
+        return torch.relu(pooled + bias)
+
+    @staticmethod
+    def _split_linear(point: torch.Tensor, voxel: torch.Tensor | None, point_voxel: torch.Tensor,
+                      weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """linear([point, voxel[point_voxel]]) with the voxel half computed per voxel -> (N, C_out)."""
+        if voxel is None:
+            return _narrow_linear(point, weight, bias)
+        c = point.shape[1]
+        per_voxel = F.linear(voxel, weight[:, c:], bias)  # (M, C_out)
+        return torch.addmm(per_voxel.index_select(0, point_voxel), point, weight[:, :c].t())
 
 
 class ColumnSquash(nn.Module):
@@ -120,7 +184,8 @@ class BevEncoder(nn.Module):
 
     def forward(self, voxels: Voxels, batch_size: int, grid: GridConfig) -> torch.Tensor:
         assert grid.Z == self.num_layers_z, (grid.Z, self.num_layers_z)
-        vf = self.vfe(voxels.features, voxels.point_voxel, voxels.num_voxels)  # (M, C)
+        counts = None if self.training else voxels.counts  # eval: segment maxima, no scatter
+        vf = self.vfe(voxels.sorted_features, voxels.sorted_voxel, voxels.num_voxels, counts)  # (M, C)
         cols = self.squash(self.stack_columns(vf, voxels))  # (Ncol, C')
         x = self.scatter_dense(cols, voxels, batch_size, grid)  # (B, C', H, W)
         return self.convs(x)
