@@ -1,5 +1,6 @@
-"""Speed of the methods, side by side: annotate frames/s with `amdnet`, `hybrid` and `rigid`,
-and the ego-motion refinement's time a sweep.
+"""Speed of the methods, side by side: annotate frames/s with `amdnet` on the logged poses (the
+pipeline before the ego-motion refinement and the rigid check), `amdnet`, `hybrid` and `rigid`
+on refined poses, and the ego-motion refinement's time a sweep.
 
     .venv/bin/python bench/bench_methods.py [--log LOG] [--seconds 2] [--reps 2]
 
@@ -25,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from readers import open_log  # noqa: E402
 from workbench.annotate import AnnotateConfig, annotate_log  # noqa: E402
 from workbench.methods import Method  # noqa: E402
-from workbench.odometry import EgoMotion  # noqa: E402
+from workbench.odometry import EgoMotion, EgoMotionConfig, PoseMode  # noqa: E402
 
 
 def main() -> None:
@@ -42,12 +43,17 @@ def main() -> None:
 
             log = tmp / "train.mcap"
             simulate_log(preset_config("train", seed=3, duration_s=args.seconds + 0.5), log)
-        fps: dict[str, list[float]] = {m.value: [] for m in Method}
+        runs = {"amdnet, logged poses (before the check)": (Method.AMDNET, PoseMode.LOGGED),
+                "amdnet, refined": (Method.AMDNET, PoseMode.REFINE),
+                "hybrid, refined (default)": (Method.HYBRID, PoseMode.REFINE),
+                "rigid, refined": (Method.RIGID, PoseMode.REFINE)}
+        fps: dict[str, list[float]] = {name: [] for name in runs}
         for _ in range(args.reps):
-            for m in (Method.AMDNET, Method.HYBRID, Method.RIGID):
+            for name, (m, mode) in runs.items():
                 s = annotate_log(log, tmp / "out.mcap", overwrite=True, config=AnnotateConfig(
-                    method=m, end_s=args.seconds, torch_threads=1))
-                fps[m.value].append(s.fps)
+                    method=m, ego_motion=EgoMotionConfig(mode=mode), end_s=args.seconds,
+                    torch_threads=1))
+                fps[name].append(s.fps)
         sweeps = [s for s, _ in zip(open_log(log).sweeps(), range(int(args.seconds * 10)))]
         points = statistics.mean(len(s.points) for s in sweeps)
         em = EgoMotion()
@@ -56,11 +62,12 @@ def main() -> None:
             t0 = time.perf_counter()
             em.step(s)
             t.append(time.perf_counter() - t0)
-    base = statistics.median(fps["amdnet"])
+    base_name = next(iter(fps))
+    base = statistics.median(fps[base_name])
     print(f"{len(sweeps)} sweeps of {points:.0f} points, {args.reps} reps")
     for name, v in fps.items():
         med = statistics.median(v)
-        print(f"annotate --method {name:7s} {med:5.2f} sweeps/s  ({med / base:.2f}x amdnet)  "
+        print(f"annotate {name:40s} {med:5.2f} sweeps/s  ({med / base:.2f}x the first)  "
               f"runs: {', '.join(f'{x:.2f}' for x in v)}")
     print(f"ego-motion refinement: median {1e3 * statistics.median(t[1:]):.1f} ms a sweep "
           f"(first sweep, preprocessing only: {1e3 * t[0]:.1f} ms)")

@@ -1,7 +1,7 @@
 """What annotate publishes on the real samples, scored as a user would see it.
 
     .venv/bin/python bench/real_logs.py [--method hybrid --method amdnet --method rigid]
-        [--ego-motion refine] [--no-tf] [--av2 DIR] [--kitti DIR]
+        [--ego-motion refine] [--no-tf] [--rigid FIELD=VALUE] [--av2 DIR] [--kitti DIR]
 
 Each sample is imported (`workbench import av2|kitti`) into a temporary folder and annotated with
 the shipped weights and annotate's defaults (`--method`, `--ego-motion` as given); then the
@@ -40,14 +40,17 @@ from workbench.eval.runner import _points_gt  # noqa: E402
 from workbench.importers import import_av2, import_kitti  # noqa: E402
 from workbench.methods import Method  # noqa: E402
 from workbench.odometry import EgoMotionConfig, PoseMode  # noqa: E402
+from workbench.rigid import RigidConfig  # noqa: E402
 from viz.motion_mcap import read_motion_frames  # noqa: E402
 
 MOVING_MPS = 0.5
 RANGE_M = 50.0
 
 
-def annotate(log: Path, out: Path, method: Method, mode: PoseMode) -> tuple[list, dict]:
-    config = AnnotateConfig(method=method, ego_motion=EgoMotionConfig(mode=mode), torch_threads=1)
+def annotate(log: Path, out: Path, method: Method, mode: PoseMode,
+             rigid: RigidConfig = RigidConfig()) -> tuple[list, dict]:
+    config = AnnotateConfig(method=method, ego_motion=EgoMotionConfig(mode=mode), torch_threads=1,
+                            rigid=rigid)
     t = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -129,7 +132,12 @@ def main() -> None:
     ap.add_argument("--no-tf", action="store_true", help="KITTI without /tf (LiDAR odometry)")
     ap.add_argument("--skip-av2", action="store_true")
     ap.add_argument("--skip-kitti", action="store_true")
+    ap.add_argument("--rigid", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a RigidConfig field for this run (repeat)")
     args = ap.parse_args()
+    defaults = RigidConfig()
+    rigid = RigidConfig(**{k: type(getattr(defaults, k))(v) for k, v in
+                           (item.split("=", 1) for item in args.rigid)})
     methods = [Method(m) for m in (args.method or ["hybrid"])]
     mode = PoseMode(args.ego_motion)
     with tempfile.TemporaryDirectory() as tmp:
@@ -144,12 +152,12 @@ def main() -> None:
                 drop_tf(kitti, tmp / "kitti_no_tf.mcap")
                 kitti = tmp / "kitti_no_tf.mcap"
         for method in methods:
-            report = {"method": method.value, "ego_motion": mode.value}
+            report = {"method": method.value, "ego_motion": mode.value, "rigid": args.rigid}
             if not args.skip_av2:
-                frames, info = annotate(av2, tmp / "av2.motion.mcap", method, mode)
+                frames, info = annotate(av2, tmp / "av2.motion.mcap", method, mode, rigid)
                 report["av2"] = {**score_av2(av2, frames), **info}
             if not args.skip_kitti:
-                frames, info = annotate(kitti, tmp / "kitti.motion.mcap", method, mode)
+                frames, info = annotate(kitti, tmp / "kitti.motion.mcap", method, mode, rigid)
                 rows = score_kitti(frames)
                 report["kitti"] = {"per_sweep": rows, **info,
                                    "others_mean_4_6": round(float(np.mean(

@@ -21,6 +21,7 @@ from workbench._placement import ThreadPlacement
 from workbench._write_behind import WriteBehind, read_ahead
 from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
 from workbench.errors import ConfigError
+from workbench.methods import Method
 from workbench.outputs import _point_records, _with_data
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -33,8 +34,9 @@ def test_pipelined_and_one_thread_annotate_write_the_same_records(tmp_path):
     outs = []
     for pipelined in (True, False):
         out = tmp_path / f"out_{pipelined}.mcap"
+        # The network alone, so that the synthetic log has objects to compare.
         summary = annotate_log(src, out, weights=weights,
-                               config=AnnotateConfig(pipelined=pipelined))
+                               config=AnnotateConfig(pipelined=pipelined, method=Method.AMDNET))
         outs.append((summary.sweeps, summary.moving_objects, _records(out)))
     (n1, o1, (msgs1, atts1, _, ch1)), (n2, o2, (msgs2, atts2, _, ch2)) = outs
     assert (n1, o1) == (n2, o2) and n1 == 8 and o1 > 0

@@ -13,7 +13,8 @@ ego motion (`workbench.odometry`), both in the current sensor frame:
    ground gate, `workbench.ground`). Points `ground_clearance_m` or more above it, up to
    `max_height_m`, within the grid's extent and beyond `min_range_m`, are the movers' candidates.
 2. Clusters: 8-connected components of the BEV cells (the grid's `cell_m`) that hold such points
-   of either sweep. A cluster smaller than `min_points` in either sweep, longer than
+   of either sweep, after a dilation by `cluster_dilation_cells` (a car seen only from behind
+   is two thin lines, one per sweep, that are 0.4-0.5 m apart at 4-5 m/s of relative speed). A cluster smaller than `min_points` in either sweep, longer than
    `max_extent_m`, or not touching the ground (its lowest point more than `max_bottom_m` up:
    canopy, signs) stays static.
 3. A cluster whose current points already lie close to the previous sweep's (median nearest
@@ -56,6 +57,7 @@ class RigidConfig:
     max_height_m: float = 3.0  # above the local ground: canopy over the road is left out
     min_range_m: float = 2.5  # the ego's own body
     min_points: int = 10
+    cluster_dilation_cells: int = 1
     max_extent_m: float = 20.0
     max_bottom_m: float = 0.8
     still_m: float = 0.25  # a cluster with fewer than `still_fraction` of its points farther
@@ -108,15 +110,18 @@ def height_above_ground(xy: np.ndarray, z: np.ndarray, cell_m: float = 1.0) -> n
     3 x 3 neighbourhood of blocks (a block that saw only a roof borrows the road beside it)."""
     if len(z) == 0:
         return np.zeros(0, np.float32)
-    ij = np.floor(np.asarray(xy, np.float64) / cell_m).astype(np.int64)
-    lo = ij.min(axis=0) - 1
-    ij -= lo
-    h, w = ij.max(axis=0) + 2
-    flat = ij[:, 0] * w + ij[:, 1]
+    xy = np.asarray(xy)
+    # Column by column: axis reductions of an (N, 2) array are strided and ~10x slower here.
+    i = np.floor(xy[:, 0] * (1.0 / cell_m)).astype(np.int64)
+    j = np.floor(xy[:, 1] * (1.0 / cell_m)).astype(np.int64)
+    i0, j0 = int(i.min()) - 1, int(j.min()) - 1
+    h, w = int(i.max()) - i0 + 2, int(j.max()) - j0 + 2
+    flat = (i - i0) * w + (j - j0)
+    zf = np.asarray(z, np.float32)
     low = np.full(h * w, np.inf, np.float32)
-    np.minimum.at(low, flat, np.asarray(z, np.float32))
+    np.minimum.at(low, flat, zf)
     ground = ndimage.minimum_filter(low.reshape(h, w), size=3, mode="nearest").ravel()
-    return np.asarray(z, np.float32) - ground[flat]
+    return zf - ground[flat]
 
 
 def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.ndarray,
@@ -137,7 +142,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     if dt_s <= 0 or n == 0 or len(prev_xyz) == 0:
         return RigidResult(velocity, dynamic, 0, 0, 0)
     c = config
-    prev = _transform(np.asarray(prev_xyz, np.float64)[:, :3], curr_from_prev).astype(np.float32)
+    prev = _transform(np.ascontiguousarray(np.asarray(prev_xyz)[:, :3], np.float32), curr_from_prev)
 
     both = np.concatenate([curr_xyz, prev])
     height = height_above_ground(both[:, :2], both[:, 2], c.ground_cell_m)
@@ -149,6 +154,8 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
             & (r2 >= c.min_range_m ** 2) & (col >= 0) & (col < W) & (row >= 0) & (row < H))
     occupied = np.zeros((H, W), bool)
     occupied[row[keep], col[keep]] = True
+    if c.cluster_dilation_cells > 0:  # the two sweeps' footprints of a mover seen end-on touch
+        occupied = _dilate(occupied, c.cluster_dilation_cells)
     labels, count = ndimage.label(occupied, structure=np.ones((3, 3), bool))
     point_label = np.where(keep, labels[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)], 0)
     cur_label, prev_label = point_label[:n], point_label[n:]
@@ -224,7 +231,31 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
 
 
 def _transform(xyz: np.ndarray, m: np.ndarray) -> np.ndarray:
-    return xyz @ m[:3, :3].T + m[:3, 3]
+    """(N, 3) points moved by the 4x4 `m`, in the points' dtype. Written out per column: numpy's
+    (N, 3) @ (3, 3) matmul takes ~80 ms for 130k points here, this ~2 ms."""
+    r, t = m[:3, :3].astype(xyz.dtype), m[:3, 3].astype(xyz.dtype)
+    out = np.empty_like(xyz)
+    for i in range(3):
+        np.multiply(xyz[:, 0], r[i, 0], out=out[:, i])
+        out[:, i] += xyz[:, 1] * r[i, 1]
+        out[:, i] += xyz[:, 2] * r[i, 2]
+        out[:, i] += t[i]
+    return out
+
+
+def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
+    """(H, W) bool grown by `k` cells in every direction (a (2k+1)^2 square), by shifted ORs
+    (~1 ms on 400 x 400; scipy's binary_dilation ~13 ms)."""
+    out = mask.copy()
+    for _ in range(k):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        wide = grown.copy()
+        wide[:, 1:] |= grown[:, :-1]
+        wide[:, :-1] |= grown[:, 1:]
+        out = wide
+    return out
 
 
 def _vote(cp: np.ndarray, pp: np.ndarray, c: RigidConfig, max_shift: float,
