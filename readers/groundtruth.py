@@ -16,6 +16,22 @@ Channels (defaults):
 Boxes are in the sensor frame of the sweep (`frame_id`) at the sweep time; `center` is the box
 centre, `size` is (length, width, height) in m, `yaw` in rad about z, `velocity` (vx, vy, vz)
 m/s over the ground in sensor axes (null = unknown: detections, or a track seen only once).
+
+Pseudo-labels (`workbench pseudo-label`, `workbench.pseudo`) use the same form under their own
+topics, in a sidecar log of their own, so they are never mistaken for ground truth:
+- `/pseudo/points` (ROS 2 PointCloud2): `point_gt_dtype()` plus `is_valid` (uint8, 0 = ignore:
+  the first sweep of a segment, a sweep whose ego motion could not be registered, points beyond
+  the labelled range, clusters whose rigid fit was ambiguous) and `confidence` (float32, the
+  object's confidence on its points, 1 on the static world, 0 where ignored). Row-for-row with
+  the sweep as `readers.open_log` reads it (non-finite and all-zero returns dropped); `class_id`
+  is `other` on movers (the rigid method does not classify), `instance_id` the box id.
+- `/pseudo/boxes` (schema `motion_workbench.Boxes`): the moving objects, class `other`, with
+  velocity, `score` = confidence in [0, 1] and an extra `yaw_rate` (rad/s, from the fit). A
+  sweep without a message here has no labels (the first sweep of a segment, for one).
+- `/pseudo/ego` (JSON, schema `motion_workbench.Pose`): the refined `world_from_sensor` the
+  labels were made with (row-major 4 x 4), per sweep, and whether it was registered.
+- Metadata `motion_workbench.pseudo_labels`: the source log (path, size, sha256), its LiDAR
+  topic and pose source, the method, the configuration and the tool version.
 """
 
 from __future__ import annotations
@@ -39,11 +55,22 @@ __all__ = [
     "boxes_to_json",
     "boxes_from_json",
     "point_gt_dtype",
+    "PSEUDO_POINTS_TOPIC",
+    "PSEUDO_BOXES_TOPIC",
+    "PSEUDO_EGO_TOPIC",
+    "PSEUDO_METADATA_NAME",
+    "POSE_SCHEMA",
+    "POSE_SCHEMA_NAME",
+    "pseudo_point_dtype",
 ]
 
 BOXES_TOPIC = "/gt/boxes"
 DETECTIONS_TOPIC = "/gt/detections"
 POINTS_TOPIC = "/gt/points"
+PSEUDO_POINTS_TOPIC = "/pseudo/points"
+PSEUDO_BOXES_TOPIC = "/pseudo/boxes"
+PSEUDO_EGO_TOPIC = "/pseudo/ego"
+PSEUDO_METADATA_NAME = "motion_workbench.pseudo_labels"
 
 # Index = class_id in `/gt/points`. "background" is the static world.
 CLASSES = (
@@ -131,3 +158,21 @@ def boxes_from_json(data: bytes | str | dict) -> tuple[int, str, list[Box]]:
 def point_gt_dtype() -> np.dtype:
     return np.dtype([("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4"), ("instance_id", "<i4"),
                      ("class_id", "<u2")])
+
+
+def pseudo_point_dtype() -> np.dtype:
+    """`/pseudo/points` rows: `point_gt_dtype()` plus `is_valid` and `confidence`."""
+    return np.dtype(point_gt_dtype().descr + [("is_valid", "u1"), ("confidence", "<f4")])
+
+
+POSE_SCHEMA_NAME = "motion_workbench.Pose"
+POSE_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "frame_id": {"type": "string"},
+        "world_from_sensor": {"type": "array", "items": {"type": "number"}},
+        "registered": {"type": "boolean"},
+    },
+    "required": ["t_ns", "frame_id", "world_from_sensor"],
+}
