@@ -134,7 +134,9 @@ def test_a_sweep_without_history_is_published_static_and_detects_nothing():
     # min_history 0 publishes it as the model made it (the ground gate still applies).
     raw = published_grids(fresh, xyz, GRID, ObjectConfig(min_history=0, ground_gate_m=0.0))
     assert raw is fresh
-    assert published_grids(_step(history=1), xyz, GRID, ObjectConfig()).velocity.any()
+    # The default waits for two earlier sweeps (a second sweep is also published static).
+    assert not published_grids(_step(history=1), xyz, GRID, ObjectConfig()).velocity.any()
+    assert published_grids(_step(history=2), xyz, GRID, ObjectConfig()).velocity.any()
     with pytest.raises(ConfigError, match="min_history"):
         ObjectConfig(min_history=-1)
 
