@@ -246,8 +246,14 @@ def view_cmd(
 
 @app.command("train")
 def train_cmd(
-    logs: list[Path] = typer.Argument(..., help="Training MCAP logs (with a /gt boxes channel)."),
+    logs: list[Path] = typer.Argument(..., help="Training MCAP logs (with a /gt boxes channel), "
+                                                "or pseudo-label sidecars (--labels pseudo|mixed)."),
     out: Path = typer.Option(..., "-o", "--out", help="Run folder: checkpoints, loss log, cache."),
+    labels: str = typer.Option(
+        "gt", "--labels",
+        help="gt (labelled logs), pseudo (sidecars of `workbench pseudo-label`: the logs they "
+             "name, with their pseudo-labels, each box weighted by its confidence) or mixed "
+             "(both; windows drawn uniformly over all)."),
     steps: int = typer.Option(400_000, "--steps", help="Total optimiser steps (across resumes)."),
     batch: int = typer.Option(4, "--batch", help="Sequences per batch."),
     sweeps: int = typer.Option(5, "--sweeps", help="Sweeps per sequence."),
@@ -292,16 +298,18 @@ def train_cmd(
     ```
     workbench train logs/*.mcap -o runs/a --steps 20000
     workbench train logs/*.mcap -o runs/a --steps 40000 --resume
+    workbench train pseudo/*.pseudo.mcap --labels pseudo --init shipped.safetensors -o runs/p
     ```
     """
     from workbench.model import ModelConfig
     from workbench.sim.config import parse_enum
-    from workbench.train import LabelSource, TrainConfig, train
+    from workbench.train import LabelSet, LabelSource, TrainConfig, train
 
     config = TrainConfig(
         steps=steps, batch_size=batch, num_sweeps=sweeps, crop_m=crop_m, lr=lr,
         lr_step_steps=lr_step, lr_gamma=lr_gamma, device=device, seed=seed,
         label_source=parse_enum(LabelSource, label_source, "label source"),
+        labels=parse_enum(LabelSet, labels, "labels"),
         checkpoint_every_steps=checkpoint_every,
         cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
         stretch_prob=stretch_prob, background_velocity_weight=background_velocity_weight,
@@ -318,6 +326,72 @@ def train_cmd(
               init_weights=init)
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
+
+
+@app.command("pseudo-label")
+def pseudo_label_cmd(
+    srcs: list[str] = typer.Argument(..., help="Unlabelled logs: files, folders (recursive "
+                                               "*.mcap), globs or URI list files."),
+    out: Path = typer.Option(..., "-o", "--out", help="Folder for the pseudo-label sidecars "
+                                                      "(STEM.KEY.pseudo.mcap) and the ledger."),
+    max_range: float = typer.Option(40.0, "--max-range", help="Points farther than this (m) "
+                                                              "are marked ignore."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Logs labelled at once (processes)."),
+    lidar_topic: Optional[str] = typer.Option(None, "--lidar-topic", help="LiDAR topic (auto)."),
+    retry_failed: bool = typer.Option(False, "--retry-failed",
+                                      help="Run failed and quarantined logs again."),
+    force: bool = typer.Option(False, "--force", help="Redo logs that are already done."),
+    json_report: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+):
+    """Pseudo-label unlabelled logs with the rigid method (refined ego motion), resumably.
+
+    Each log gets a sidecar MCAP of pseudo ground truth (/pseudo/points, /pseudo/boxes,
+    /pseudo/ego; see readers/groundtruth.py) that `workbench train --labels pseudo|mixed`
+    reads. A re-run skips the logs already done. Exit code 0 when every log is done, 3 when
+    some failed (each named with its error), 2 on an error.
+
+    Examples:
+
+    ```
+    workbench pseudo-label fleet/*.mcap --out pseudo/
+    workbench train pseudo/*.pseudo.mcap --labels pseudo --init shipped.safetensors -o runs/p
+    ```
+    """
+    import dataclasses
+
+    from workbench.pseudo import LabelConfig, PseudoLabelConfig
+    from workbench.pseudo.run import pseudo_label
+
+    config = PseudoLabelConfig(labels=dataclasses.replace(LabelConfig(), max_range_m=max_range),
+                               lidar_topic=lidar_topic)
+
+    def show(row: dict) -> None:
+        name = Path(row["input"]).name
+        if json_report:
+            return
+        if row["status"] == "done":
+            how = f"{row['sweeps']} sweeps in {row['seconds']:.1f} s" if row["action"] == "ran" \
+                else f"{row['action']}: done before"
+            typer.echo(f"{name}: {how} -> {Path(row['output']).name}")
+        elif row["action"] == "ran":
+            last = row["error"].strip().splitlines()[-1] if row["error"] else ""
+            typer.secho(f"{name}: {row['status']}: {last}", fg=typer.colors.RED, err=True)
+        else:
+            typer.secho(f"{name}: {row['status']} before (--retry-failed runs it again)",
+                        fg=typer.colors.RED, err=True)
+
+    report = pseudo_label(srcs, out, config, workers=workers, force=force,
+                          retry_failed=retry_failed, on_job=show)
+    if json_report:
+        typer.echo(report.to_json())
+    else:
+        done = report.count("status", "done")
+        typer.echo(f"{done} of {len(report.jobs)} logs pseudo-labelled in {out} "
+                   f"({report.count('action', 'ran')} run now, {report.seconds:.1f} s)")
+        for u in report.unreadable:
+            typer.secho(f"unreadable: {u['error']}", fg=typer.colors.RED, err=True)
+    if not report.ok:
+        raise typer.Exit(code=3)
 
 
 @app.command("average-weights")

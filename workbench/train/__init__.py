@@ -6,12 +6,14 @@
 
 from workbench.train.augment import SequenceSample, augment_sequence, similarity
 from workbench.train.batch import Batch, choose_crop, make_batch
-from workbench.train.dataset import CacheSpec, LabelSource, LogCache, TrainingSet, cache_log
+from workbench.train.dataset import (CacheSpec, LabelSet, LabelSource, LogCache, TrainingSet,
+                                     cache_log)
 from workbench.train.loop import TrainConfig, TrainResult, train
 
 __all__ = [
     "Batch",
     "CacheSpec",
+    "LabelSet",
     "LabelSource",
     "LogCache",
     "SequenceSample",

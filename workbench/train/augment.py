@@ -32,6 +32,8 @@ class SequenceSample:
     ignore_points (N_last,) bool or None: last-sweep points of movers no label covers.
     earlier_boxes / earlier_ignore: the same for the k sweeps before the last one (oldest
     first, each in its own sensor frame) when a loss covers several steps; empty otherwise.
+    box_weights: None (every label weighs 1), or one (K,) array of loss weights per labelled
+    sweep, oldest first, row for row with its boxes (pseudo-labels' confidences).
     """
 
     points: tuple[np.ndarray, ...]
@@ -40,6 +42,7 @@ class SequenceSample:
     ignore_points: np.ndarray | None = None
     earlier_boxes: tuple[LabelBoxes, ...] = ()
     earlier_ignore: tuple[np.ndarray | None, ...] = ()
+    box_weights: tuple[np.ndarray, ...] | None = None
 
     def __post_init__(self) -> None:
         T = len(self.points)
@@ -48,6 +51,9 @@ class SequenceSample:
         assert len(self.earlier_ignore) == k < T, (k, len(self.earlier_ignore), T)
         for ign, p in zip((*self.earlier_ignore, self.ignore_points), self.points[T - 1 - k:]):
             assert ign is None or ign.shape == (p.shape[0],), (ign.shape, p.shape)
+        if self.box_weights is not None:
+            assert [len(w) for w in self.box_weights] == \
+                [len(b) for b in (*self.earlier_boxes, self.boxes)], self.box_weights
 
     @property
     def label_sweeps(self) -> int:
@@ -60,6 +66,12 @@ class SequenceSample:
         boxes = (*self.earlier_boxes, self.boxes)
         ignore = (*self.earlier_ignore, self.ignore_points)
         return [(T - 1 - k + i, b, ign) for i, (b, ign) in enumerate(zip(boxes, ignore))]
+
+    def step_weights(self) -> list[np.ndarray]:
+        """(K,) loss weights of every labelled sweep's boxes, in `step_labels`' order."""
+        if self.box_weights is not None:
+            return list(self.box_weights)
+        return [np.ones(len(b)) for b in (*self.earlier_boxes, self.boxes)]
 
 
 def similarity(rotation_rad: float, scale: float) -> np.ndarray:

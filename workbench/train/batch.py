@@ -16,6 +16,7 @@ import torch
 from workbench.grid import GridConfig, crop_like
 from workbench.labels import DYNAMIC_THRESHOLD_MPS, LabelBoxes, Labels, rasterize_labels
 from workbench.train.augment import SequenceSample
+from workbench.train.confidence import box_weight_grid
 
 __all__ = ["Batch", "choose_crop", "make_batch"]
 
@@ -27,7 +28,9 @@ class Batch:
     points[t] (N_t, C) float32 and batch_index[t] (N_t,) int64: sweep t of every sequence;
     world_from_sensor (B, T, 4, 4) float64; grid: the crop; labels: those of the last
     `label_sweeps` sweeps of each sequence, (B * label_sweeps, ...) with sequence b's sweeps at
-    b * label_sweeps + i, oldest first (the order of `AMDNet.forward(..., steps=k)` flattened).
+    b * label_sweeps + i, oldest first (the order of `AMDNet.forward(..., steps=k)` flattened);
+    weight: None, or (B * label_sweeps, H, W) float32 loss weights in the labels' order when a
+    sample carries box weights (`workbench.train.confidence`).
     """
 
     points: list[torch.Tensor]
@@ -36,6 +39,7 @@ class Batch:
     grid: GridConfig
     labels: Labels
     label_sweeps: int = 1
+    weight: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> "Batch":
         return Batch(
@@ -45,6 +49,7 @@ class Batch:
             grid=self.grid,
             labels=self.labels.to(device),
             label_sweeps=self.label_sweeps,
+            weight=None if self.weight is None else self.weight.to(device),
         )
 
 
@@ -87,14 +92,19 @@ def make_batch(samples: list[SequenceSample], grid: GridConfig, *,
               for t in range(T)]
     batch_index = [torch.from_numpy(np.concatenate(
         [np.full(int(m[t].sum()), b, np.int64) for b, m in enumerate(inside)])) for t in range(T)]
-    labels = []
+    labels, weights = [], []
+    weighted = any(s.box_weights is not None for s in samples)
     for s, m in zip(samples, inside):
-        for t, boxes, ignore in s.step_labels():
+        for (t, boxes, ignore), w in zip(s.step_labels(), s.step_weights()):
             labels.append(rasterize_labels(grid, boxes, s.points[t][m[t], :3],
                                            dynamic_threshold_mps=dynamic_threshold_mps,
                                            ignore_points=None if ignore is None else ignore[m[t]]))
+            if weighted:
+                weights.append(box_weight_grid(grid, boxes, w))
     poses = torch.from_numpy(np.stack([s.world_from_sensor for s in samples]))  # (B, T, 4, 4)
-    return Batch(points, batch_index, poses, grid, Labels.stack(labels), label_sweeps=k)
+    weight = torch.from_numpy(np.stack(weights)) if weighted else None  # (B * k, H, W)
+    return Batch(points, batch_index, poses, grid, Labels.stack(labels), label_sweeps=k,
+                 weight=weight)
 
 
 def _inside(grid: GridConfig, p: np.ndarray) -> np.ndarray:

@@ -12,7 +12,10 @@ and every option that changes its content.
 Label sources (`LabelSource`): `gt` reads `/gt/boxes` (true velocities); `detections` runs the
 Kalman tracker (`workbench.tracking.track_boxes`) over `/gt/detections`, the paper's pipeline and
 the way to train on one's own fleet logs with a boxes channel. Either way only `label_classes`
-are kept.
+are kept. `pseudo` reads a pseudo-label sidecar of `workbench pseudo-label` instead of a log
+(`workbench.train.pseudo_labels`): the points of the log it names, its boxes (every class) with
+their confidences as loss weights (`box_weight`; 1 for the other sources), its ignore marks and
+its refined poses.
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ from workbench.errors import ConfigError, SourceNotFoundError
 from workbench.labels import DYNAMIC_THRESHOLD_MPS, LabelBoxes
 from workbench.train.augment import SequenceSample
 
-__all__ = ["CACHE_VERSION", "XYZ_STEP_M", "CacheSpec", "LabelSource", "LogCache", "TrainingSet",
-           "cache_log"]
+__all__ = ["CACHE_VERSION", "XYZ_STEP_M", "CacheSpec", "LabelSet", "LabelSource", "LogCache",
+           "TrainingSet", "cache_log"]
 
 CACHE_VERSION = 1
 XYZ_STEP_M = 0.005  # int16 at 5 mm covers +-163 m, far below LiDAR noise
@@ -46,6 +49,16 @@ _MAX_YAW_RATE_RADPS = 1.5  # beyond any car or pedestrian: a yaw flip in the box
 class LabelSource(enum.Enum):
     GT = "gt"
     DETECTIONS = "detections"
+    PSEUDO = "pseudo"
+
+
+class LabelSet(enum.Enum):
+    """Which logs a run trains on: `gt` labelled logs (boxes of their `LabelSource`), `pseudo`
+    pseudo-label sidecars only, `mixed` both (each read by its kind)."""
+
+    GT = "gt"
+    PSEUDO = "pseudo"
+    MIXED = "mixed"
 
 
 @dataclass(frozen=True)
@@ -129,13 +142,21 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
 
-    box_topic = BOXES_TOPIC if spec.label_source is LabelSource.GT else DETECTIONS_TOPIC
-    boxes_by_t = _read_boxes(log, box_topic)
+    pseudo = None
+    if spec.label_source is LabelSource.PSEUDO:
+        from workbench.train.pseudo_labels import read_pseudo_labels
+
+        pseudo = read_pseudo_labels(log)
+        boxes_by_t = pseudo.boxes
+        box_topic = "/pseudo/boxes"
+    else:
+        box_topic = BOXES_TOPIC if spec.label_source is LabelSource.GT else DETECTIONS_TOPIC
+        boxes_by_t = _read_boxes(log, box_topic)
     if not boxes_by_t:
         raise SourceNotFoundError(f"{log}: no messages on {box_topic!r}; training needs label "
                                   f"boxes (label source {spec.label_source.value!r})")
     movers_by_t: dict[int, bytes] = {}
-    if spec.ignore_unlabelled_movers:
+    if spec.ignore_unlabelled_movers and pseudo is None:
         from readers.mcap_io import McapSource
         from readers.pointcloud2 import parse_pointcloud2
 
@@ -147,7 +168,13 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     col = None
     with open(tmp / "xyz.i16", "wb") as f_xyz, open(tmp / "feat.f32", "wb") as f_feat, \
             open(tmp / "mover.u8", "wb") as f_mov:
-        for sw in open_log(log, lidar_topic=spec.lidar_topic, untwist=True).sweeps():
+        if pseudo is None:
+            sweeps = open_log(log, lidar_topic=spec.lidar_topic, untwist=True).sweeps()
+        else:  # the source log, read as the labeller read it, with the labels' refined poses
+            sweeps = _pseudo_sweeps(open_log(pseudo.source, lidar_topic=pseudo.lidar_topic,
+                                             pose_source=pseudo.pose_source,
+                                             untwist=pseudo.pose_source != "none"), pseudo)
+        for sw in sweeps:
             if col is None:
                 missing = [n for n in spec.point_features if n not in sw.fields]
                 if missing:
@@ -158,7 +185,13 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
             keep = ((np.hypot(p[:, 0], p[:, 1]) <= spec.max_radius_m)
                     & (p[:, 2] >= spec.z_min_m) & (p[:, 2] <= spec.z_max_m))
             mover = np.zeros(len(p), dtype=bool)
-            if sw.t_ns in movers_by_t:
+            if pseudo is not None:
+                mover = pseudo.ignore[sw.t_ns]
+                if len(mover) != len(p):
+                    raise ConfigError(f"{log}: /pseudo/points at t={sw.t_ns} ns has {len(mover)} "
+                                      f"rows, the sweep of {pseudo.source} {len(p)}; the "
+                                      "sidecar does not label this log as it reads now")
+            elif sw.t_ns in movers_by_t:
                 rows = _gt_mover_rows(movers_by_t.pop(sw.t_ns), spec.mover_threshold_mps)
                 if len(rows) == len(p):
                     mover = rows
@@ -186,8 +219,9 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
         tracked = track_boxes(frames)
         boxes_by_t = {int(t): b for t, b in zip(t_ns, tracked)}
     labelled = np.array([int(t) in boxes_by_t for t in t_ns])
+    # Pseudo boxes have no class to filter by (the rigid method does not classify).
     rows = [(s, b) for s, t in enumerate(t_ns) for b in boxes_by_t.get(int(t), [])
-            if b.cls in spec.label_classes and b.velocity is not None]
+            if (pseudo is not None or b.cls in spec.label_classes) and b.velocity is not None]
     arr = {
         "box_sweep": np.array([s for s, _ in rows], np.int64),
         "box_id": np.array([b.id for _, b in rows], np.int64),
@@ -199,6 +233,14 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     yaw_world = arr["box_yaw"] + np.array([yaw_of(poses[s]) for s, _ in rows])
     arr["box_yaw_rate"] = (_yaw_rates(arr["box_id"], arr["box_sweep"], t_ns, yaw_world)
                            if spec.yaw_rate_from_boxes else np.zeros(len(rows)))
+    arr["box_weight"] = np.ones(len(rows))
+    if pseudo is not None:  # the fit's own yaw rate, and its confidence as the loss weight
+        rates = {(int(t_ns[s]), b.id): r for s in range(len(t_ns))
+                 for b, r in zip(boxes_by_t.get(int(t_ns[s]), []),
+                                 pseudo.yaw_rate.get(int(t_ns[s]), []))}
+        arr["box_yaw_rate"] = np.array([rates[(int(t_ns[s]), b.id)] for s, b in rows],
+                                       np.float64)
+        arr["box_weight"] = np.array([b.score for _, b in rows], np.float64)
     np.savez(tmp / "sweeps.npz", t_ns=t_ns, world_from_sensor=poses, labelled=labelled,
              counts=np.asarray(counts, np.int64), **arr)
     meta = {"version": CACHE_VERSION, "log": str(log), "fields": list(spec.point_features),
@@ -207,6 +249,16 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     return final
+
+
+def _pseudo_sweeps(log, pseudo):
+    """The log's sweeps that the sidecar labels, each with the sidecar's refined pose."""
+    import dataclasses
+
+    for sw in log.sweeps():
+        pose = pseudo.world_from_sensor.get(int(sw.t_ns))
+        if pose is not None and int(sw.t_ns) in pseudo.ignore:
+            yield dataclasses.replace(sw, world_from_sensor=pose)
 
 
 class LogCache:
@@ -279,6 +331,12 @@ class LogCache:
                           yaw=bx["box_yaw"][a:b], velocity=bx["box_velocity"][a:b],
                           yaw_rate=bx["box_yaw_rate"][a:b])
 
+    def box_weights(self, s: int) -> np.ndarray:
+        """(K,) loss weights of `boxes(s)`, row for row: pseudo-labels' confidences, else 1."""
+        a, b = self._box_off[s], self._box_off[s + 1]
+        w = self._boxes.get("box_weight")
+        return np.ones(b - a) if w is None else w[a:b]
+
     def box_ids(self, s: int) -> np.ndarray:
         """(K,) track ids of `boxes(s)`, row for row."""
         return self._boxes["box_id"][self._box_off[s]:self._box_off[s + 1]]
@@ -296,11 +354,14 @@ class LogCache:
             return mover if mover.any() else None
 
         earlier = range(end - min(label_sweeps, T) + 1, end)
+        weights = [self.box_weights(s) for s in (*earlier, end)]
+        weighted = any((w != 1).any() for w in weights)  # else the unweighted loss, as before
         return SequenceSample(points=tuple(self._points_at(rows[s]) for s in idx),
                               world_from_sensor=self.world_from_sensor[list(idx)].copy(),
                               boxes=self.boxes(end), ignore_points=movers(end),
                               earlier_boxes=tuple(self.boxes(s) for s in earlier),
-                              earlier_ignore=tuple(movers(s) for s in earlier))
+                              earlier_ignore=tuple(movers(s) for s in earlier),
+                              box_weights=tuple(weights) if weighted else None)
 
 
 class TrainingSet:

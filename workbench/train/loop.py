@@ -28,7 +28,9 @@ from workbench.train.augment import (augment_boxes, augment_sequence, random_aug
                                      similarity)
 from workbench.train.batch import Batch, choose_crop, make_batch
 from workbench.train.stretch import StretchConfig, stretch_vehicles
-from workbench.train.dataset import CacheSpec, LabelSource, LogCache, TrainingSet, cache_log
+from workbench.train.confidence import confidence_weighted_loss
+from workbench.train.dataset import (CacheSpec, LabelSet, LabelSource, LogCache, TrainingSet,
+                                     cache_log)
 from workbench.train.state import (latest_state, load_optimizer_state, prune_checkpoints,
                                    save_train_state)
 
@@ -52,6 +54,10 @@ class TrainConfig:
     bus-sized (`workbench.train.stretch`; 0 = off, the paper has no such augmentation).
     `background_velocity_weight`: weight of a velocity loss towards 0 on the static world's cells
     (`workbench.model.loss`; 0 = off, the paper's loss).
+    `labels`: which logs the run takes (`LabelSet`): `gt` labelled logs, `pseudo` pseudo-label
+    sidecars (`workbench pseudo-label`), `mixed` both; windows are drawn uniformly over all logs'
+    windows, and the loss on a pseudo-labelled box's cells is weighted by its confidence
+    (`workbench.train.confidence`).
     """
 
     steps: int = 400_000
@@ -83,6 +89,7 @@ class TrainConfig:
     loss_sweeps: int = 1
     stretch_prob: float = 0.0
     background_velocity_weight: float = 0.0
+    labels: LabelSet = LabelSet.GT
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
@@ -108,10 +115,16 @@ class TrainConfig:
                               f"{self.label_classes!r}")
         if not isinstance(self.label_source, LabelSource):
             raise ConfigError(f"label_source must be a LabelSource, got {self.label_source!r}")
+        if self.label_source is LabelSource.PSEUDO:
+            raise ConfigError("label_source is for labelled logs (gt or detections); train on "
+                              "pseudo-labels with labels=LabelSet.PSEUDO or MIXED")
+        if not isinstance(self.labels, LabelSet):
+            raise ConfigError(f"labels must be a LabelSet, got {self.labels!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["label_source"] = self.label_source.value
+        d["labels"] = self.labels.value
         d["label_classes"] = list(self.label_classes)
         return d
 
@@ -168,8 +181,32 @@ def _load_data(config: TrainConfig, model_config, logs: list[Path], out_dir: Pat
         mover_threshold_mps=config.dynamic_threshold_mps,
     )
     cache_dir = Path(config.cache_dir) if config.cache_dir else out_dir / "cache"
-    caches = [LogCache(cache_log(p, cache_dir, spec)) for p in logs]
+    specs = _log_specs(config, logs, spec)
+    caches = [LogCache(cache_log(p, cache_dir, s)) for p, s in zip(logs, specs)]
     return TrainingSet(caches, config.num_sweeps, label_sweeps=config.loss_sweeps)
+
+
+def _log_specs(config: TrainConfig, logs: list[Path], spec: CacheSpec) -> list[CacheSpec]:
+    """Each log's cache spec: a pseudo-label sidecar's reads its pseudo-labels, a labelled
+    log's its `label_source`; a log of a kind that `config.labels` does not take is an error."""
+    import dataclasses
+
+    from workbench.pseudo.sidecar import is_sidecar
+
+    pseudo = [is_sidecar(p) for p in logs]
+    wrong = {LabelSet.GT: [p for p, s in zip(logs, pseudo) if s],
+             LabelSet.PSEUDO: [p for p, s in zip(logs, pseudo) if not s]}.get(config.labels, [])
+    if wrong:
+        what = ("pseudo-label sidecars (train them with --labels pseudo or mixed)"
+                if config.labels is LabelSet.GT else
+                "no pseudo-label sidecars (make them with `workbench pseudo-label`)")
+        raise ConfigError(f"--labels {config.labels.value}: {', '.join(map(str, wrong[:3]))}"
+                          f"{' ...' if len(wrong) > 3 else ''} are {what}")
+    if config.labels is LabelSet.MIXED and (all(pseudo) or not any(pseudo)):
+        raise ConfigError(f"--labels mixed needs both labelled logs and pseudo-label sidecars; "
+                          f"got {'only sidecars' if all(pseudo) else 'no sidecar'}")
+    as_pseudo = dataclasses.replace(spec, label_source=LabelSource.PSEUDO)
+    return [as_pseudo if s else spec for s in pseudo]
 
 
 def _read_log(path: Path, upto_step: int) -> list[dict]:
@@ -273,8 +310,13 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
             torch.manual_seed(config.seed * 1_000_003 + step)
             batch = _batch(data, model_config.grid, config, step).to(device)
             out = _forward(model, batch)
-            parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta,
-                                background_weight=config.background_velocity_weight)
+            if batch.weight is None:
+                parts = amdnet_loss(out, batch.labels, alpha=config.alpha, beta=config.beta,
+                                    background_weight=config.background_velocity_weight)
+            else:  # pseudo-labels in the batch: each box's cells weighted by its confidence
+                parts = confidence_weighted_loss(
+                    out, batch.labels, batch.weight, alpha=config.alpha, beta=config.beta,
+                    background_weight=config.background_velocity_weight)
             optimizer.zero_grad(set_to_none=True)
             parts.total.backward()
             if config.grad_clip_norm > 0:
