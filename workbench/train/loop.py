@@ -188,9 +188,16 @@ def _load_data(config: TrainConfig, model_config, logs: list[Path], out_dir: Pat
 
 def _log_specs(config: TrainConfig, logs: list[Path], spec: CacheSpec) -> list[CacheSpec]:
     """Each log's cache spec: a pseudo-label sidecar's reads its pseudo-labels, a labelled
-    log's its `label_source`; a log of a kind that `config.labels` does not take is an error."""
+    log's its `label_source`."""
     import dataclasses
 
+    as_pseudo = dataclasses.replace(spec, label_source=LabelSource.PSEUDO)
+    return [as_pseudo if s else spec for s in _label_kinds(config, logs)]
+
+
+def _label_kinds(config: TrainConfig, logs: list[Path]) -> list[bool]:
+    """Which logs are pseudo-label sidecars; a log of a kind that `config.labels` does not take
+    is an error naming it."""
     from workbench.pseudo.sidecar import is_sidecar
 
     pseudo = [is_sidecar(p) for p in logs]
@@ -205,8 +212,7 @@ def _log_specs(config: TrainConfig, logs: list[Path], spec: CacheSpec) -> list[C
     if config.labels is LabelSet.MIXED and (all(pseudo) or not any(pseudo)):
         raise ConfigError(f"--labels mixed needs both labelled logs and pseudo-label sidecars; "
                           f"got {'only sidecars' if all(pseudo) else 'no sidecar'}")
-    as_pseudo = dataclasses.replace(spec, label_source=LabelSource.PSEUDO)
-    return [as_pseudo if s else spec for s in pseudo]
+    return pseudo
 
 
 def _read_log(path: Path, upto_step: int) -> list[dict]:
@@ -240,6 +246,7 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     logs = [Path(p) for p in logs]
     if not logs:
         raise ConfigError("train needs at least one log")
+    _label_kinds(config, logs)  # before the run folder is made
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' asked for, but torch sees no CUDA device")
     previous_threads = torch.get_num_threads()
