@@ -415,6 +415,41 @@ def average_weights_cmd(
     typer.echo(f"wrote {path} (mean of {len(checkpoints)} checkpoints)")
 
 
+@app.command("export")
+def export_cmd(
+    weights: Optional[Path] = typer.Argument(None, help="Checkpoint (default: the shipped weights)."),
+    fmt: str = typer.Option("onnx", "--format", help="onnx (the only format for now)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx, "
+                                                                 "or amdnet_rnn.onnx here)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+):
+    """Export the network's streaming step as one ONNX graph (docs/export.md).
+
+    Inputs: the voxelised sweep, the previous hidden state and the 4x4 ego motion between the
+    two sweeps; outputs: the new hidden state, velocity and segmentation. Needs the onnx extra
+    (`pip install 'motion-workbench[onnx]'`).
+
+    Examples:
+
+    ```
+    workbench export --format onnx -o amdnet.onnx
+    workbench export runs/a/final.safetensors
+    ```
+    """
+    if fmt != "onnx":
+        raise typer.BadParameter(f"--format must be onnx, got {fmt!r}")
+    from workbench.model import checkpoint_sha256, default_weights_path, export_onnx, load_checkpoint
+
+    path = weights if weights is not None else default_weights_path()
+    if out is None:
+        out = path.with_suffix(".onnx") if weights is not None else Path(path.with_suffix(".onnx").name)
+    model, _ = load_checkpoint(path)
+    written = export_onnx(model, out, force=force,
+                          metadata={"checkpoint": path.name, "checkpoint_sha256": checkpoint_sha256(path)})
+    typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {model.config.variant.value}, "
+               f"grid {model.config.grid.H}x{model.config.grid.W})")
+
+
 @app.command("simulate")
 def simulate_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="Output .mcap."),

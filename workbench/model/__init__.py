@@ -15,6 +15,8 @@ from workbench.model.checkpoint import (
 )
 from workbench.model.config import ModelConfig, Variant
 from workbench.model.egomotion import warp
+from workbench.model.export import export_onnx
+from workbench.model.runtime import Runtime
 from workbench.model.stream import MotionStream, ResetReason, StepResult
 from workbench.model.voxelize import Voxels, voxelize
 
@@ -24,12 +26,14 @@ __all__ = [
     "ModelConfig",
     "MotionStream",
     "ResetReason",
+    "Runtime",
     "StepResult",
     "Variant",
     "Voxels",
     "average_checkpoints",
     "checkpoint_sha256",
     "default_weights_path",
+    "export_onnx",
     "load_checkpoint",
     "load_default_model",
     "load_extra_tensors",

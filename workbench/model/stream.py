@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import enum
 from collections import deque
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from workbench.errors import InputError, PoseError
+from workbench.errors import ConfigError, InputError, PoseError
 from workbench.grid import GridConfig, curr_from_prev
 from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
 from workbench.model.config import Variant
 from workbench.model.egomotion import warp
 from workbench.model.inference import optimize_for_inference
+from workbench.model.runtime import OnnxStep, Runtime
 
 __all__ = ["MotionStream", "ResetReason", "StepResult"]
 
@@ -57,16 +59,28 @@ class MotionStream:
     state is not kept (it cannot be warped into the next frame). NO_ODO ignores poses.
     `points` rows with a NaN or inf are dropped and counted; `grid` defaults to the model's. The
     stream runs on its own inference copy of `model` (`optimize=True`); the caller's is untouched.
+    `runtime=Runtime.ONNXRUNTIME` (RNN, CPU; the `onnx` extra) runs everything after the
+    voxelisation as the exported graph (`export.py`) in ONNX Runtime, with the same state rules;
+    `onnx_graph` runs another file with that graph's inputs and outputs (e.g. a quantised copy).
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
-                 max_gap_ns: int = 300_000_000, optimize: bool = True):
+                 max_gap_ns: int = 300_000_000, optimize: bool = True, runtime: Runtime | str = Runtime.TORCH,
+                 onnx_graph: str | Path | None = None):
         # optimize: run a BN-folded, channels-last copy (`inference.optimize_for_inference`).
         self.model = (optimize_for_inference(model) if optimize else model.eval()).to(device)
         self.config = model.config
         self.device = torch.device(device)
         self.grid = grid if grid is not None else self.config.grid
         self.config.check_grid(self.grid)
+        # runtime: ONNXRUNTIME runs the step after voxelisation as the exported graph (`runtime.py`).
+        self.runtime = Runtime(runtime)
+        self._onnx = None
+        if self.runtime is Runtime.ONNXRUNTIME:
+            if self.config.variant is not Variant.RNN or self.device.type != "cpu":
+                raise ConfigError(f"--runtime onnxruntime runs the {Variant.RNN.value} variant on the CPU, got "
+                                  f"{self.config.variant.value} on {self.device}")
+            self._onnx = OnnxStep(model, self.grid, graph=onnx_graph)
         if max_gap_ns <= 0:
             raise InputError(f"max_gap_ns must be > 0, got {max_gap_ns}")
         self.max_gap_ns = int(max_gap_ns)
@@ -126,7 +140,12 @@ class MotionStream:
         if variant is Variant.PCT:
             return self._run_pct(pts, pose)
         zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
-        x = model.encode(model.voxelize(pts, zeros, grid, 1), 1, grid)  # (1, C, H, W)
+        voxels = model.voxelize(pts, zeros, grid, 1)
+        if self._onnx is not None:
+            cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
+            self._hidden, out = self._onnx.step(voxels, self._hidden, cfp)
+            return out
+        x = model.encode(voxels, 1, grid)  # (1, C, H, W)
         if variant.is_recurrent:
             cfp = None
             if self._hidden is not None and variant is Variant.RNN:

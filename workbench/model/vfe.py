@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -101,14 +103,21 @@ class VoxelFeatureEncoder(nn.Module):
 
     def _forward_eval(self, features: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int,
                       counts: torch.Tensor | None) -> torch.Tensor:
+        return self.forward_pooled(features, point_voxel,
+                                   lambda x: _voxel_max(x, point_voxel, num_voxels, counts))
+
+    def forward_pooled(self, features: torch.Tensor, point_voxel: torch.Tensor,
+                       voxel_max: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        """The eval-mode VFE with the caller's max-pool `voxel_max`: (N, C) -> (M, C) per voxel."""
+        assert not self.training, "the split form needs fixed norms (eval mode)"
         point, voxel = features, None  # the layer input is [point, voxel[point_voxel]]
         for layer in self.layers:
             weight, bias = _affine(layer.linear, layer.norm)
             point = torch.relu(self._split_linear(point, voxel, point_voxel, weight, bias))  # (N, C/2)
-            voxel = _voxel_max(point, point_voxel, num_voxels, counts)  # (M, C/2)
+            voxel = voxel_max(point)  # (M, C/2)
         weight, bias = _affine(self.last, self.last_norm)
         c = point.shape[1]
-        pooled = _voxel_max(F.linear(point, weight[:, :c].contiguous()), point_voxel, num_voxels, counts)  # (M, C)
+        pooled = voxel_max(F.linear(point, weight[:, :c].contiguous()))  # (M, C)
         if voxel is not None:
             pooled = torch.addmm(pooled, voxel, weight[:, c:].t())
         return torch.relu(pooled + bias)

@@ -1,0 +1,197 @@
+"""The exported streaming step (model/export.py) and the ONNX Runtime engine (model/runtime.py):
+one graph from the voxelised sweep, the previous state and the ego motion to the new state and
+both grids, equal to the torch step within 1e-4 (warp included), in any point order."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from readers.transforms import from_xyz_yaw
+from workbench.errors import ConfigError, OutputExistsError
+from workbench.grid import curr_from_prev
+from workbench.model import MotionStream, Runtime, Variant, export_onnx, save_checkpoint
+from workbench.model.export import INPUT_NAMES, OUTPUT_NAMES, StreamingStep, step_inputs
+from workbench.model.runtime import OnnxStep, _graph_key
+
+from tests.model_helpers import SMALL_GRID, small_model, sweep
+
+ort = pytest.importorskip("onnxruntime")
+
+TOLERANCE = dict(atol=1e-4, rtol=1e-4)  # float32 sums in another order; the documented bound
+
+
+def _pose(t: int) -> np.ndarray:
+    """0.35 m and 4 degrees a sweep: sub-cell shifts and a rotation, so the warp is exercised."""
+    return from_xyz_yaw(5.0 + 0.35 * t, -2.0 + 0.1 * t, 1.7, math.radians(30.0 + 4.0 * t))
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory):
+    """A small RNN model and its exported graph, which is also the engine cache's only entry."""
+    model = small_model(Variant.RNN, seed=3)
+    cache = tmp_path_factory.mktemp("onnx-cache")
+    previous = os.environ.get("WORKBENCH_CACHE_DIR")
+    os.environ["WORKBENCH_CACHE_DIR"] = str(cache)
+    try:
+        OnnxStep(model, SMALL_GRID, threads=1)
+        (path,) = (cache / "onnx").glob("*.onnx")
+        yield model, path
+    finally:
+        if previous is None:
+            os.environ.pop("WORKBENCH_CACHE_DIR")
+        else:
+            os.environ["WORKBENCH_CACHE_DIR"] = previous
+
+
+def _session(path):
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def _inputs(model, points: np.ndarray):
+    step = StreamingStep(model)
+    pts = torch.from_numpy(points)
+    return step, step_inputs(step.net.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), SMALL_GRID, 1),
+                             SMALL_GRID)
+
+
+def test_the_graph_has_the_documented_inputs_and_outputs(graph):
+    """Inputs, outputs, their element types and the config in the metadata, as docs/export.md says."""
+    model, path = graph
+    s = _session(path)
+    assert tuple(i.name for i in s.get_inputs()) == INPUT_NAMES
+    assert tuple(o.name for o in s.get_outputs()) == OUTPUT_NAMES
+    types = {i.name: i.type for i in s.get_inputs()}
+    assert types == {"point_features": "tensor(float)", "point_voxel": "tensor(int64)",
+                     "voxel_slot": "tensor(int64)", "column_cell": "tensor(int64)",
+                     "hidden_prev": "tensor(float)", "curr_from_prev": "tensor(double)"}
+    c = model.config
+    shapes = {o.name: o.shape for o in s.get_outputs()}
+    assert shapes["hidden"] == [1, c.hidden_channels, SMALL_GRID.H, SMALL_GRID.W]
+    assert shapes["velocity"] == [1, 2, SMALL_GRID.H, SMALL_GRID.W]
+    assert shapes["seg_logit"] == [1, 1, SMALL_GRID.H, SMALL_GRID.W]
+    assert '"variant": "rnn"' in s.get_modelmeta().custom_metadata_map["model_config"]
+
+
+def test_the_graph_equals_the_torch_step_over_a_driving_sequence(graph):
+    """Four sweeps with a moving, turning ego: state, velocity and logit equal the torch step's."""
+    model, path = graph
+    s = _session(path)
+    step, _ = _inputs(model, sweep(10))
+    hidden_t = hidden_o = torch.zeros(1, model.config.hidden_channels, SMALL_GRID.H, SMALL_GRID.W)
+    with torch.no_grad():
+        for t in range(4):
+            _, inputs = _inputs(model, sweep(600, seed=t))
+            matrix = torch.from_numpy(curr_from_prev(_pose(t - 1), _pose(t))[None]) if t else torch.eye(4).double()[None]
+            ref = step(*inputs, hidden_t, matrix)
+            got = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in inputs] + [hidden_o.numpy(), matrix.numpy()])))
+            for name, g, r in zip(OUTPUT_NAMES, got, ref):
+                torch.testing.assert_close(torch.from_numpy(g), r, **TOLERANCE, msg=f"{name} at sweep {t}")
+            hidden_t, hidden_o = ref[0], torch.from_numpy(got[0])
+    assert float(hidden_t.abs().max()) > 0.1  # a state that carries something
+
+
+def test_onnxruntime_stream_equals_the_torch_stream(graph):
+    """MotionStream(runtime=onnxruntime) publishes the torch stream's grids, resets included."""
+    model, _ = graph
+    torch_stream, onnx_stream = MotionStream(model), MotionStream(model, runtime=Runtime.ONNXRUNTIME)
+    times = [0, 1, 2, 3, 9, 10]  # a gap after the fourth sweep: both streams reset
+    for t in times:
+        pts = sweep(500, seed=t)
+        a = torch_stream.step(pts, _pose(t), t * 100_000_000)
+        b = onnx_stream.step(pts, _pose(t), t * 100_000_000)
+        assert (a.reset_reason, a.history) == (b.reset_reason, b.history)
+        np.testing.assert_allclose(b.dynamic_prob, a.dynamic_prob, atol=1e-4)
+        sure = np.abs(a.dynamic_prob - 0.5) > 1e-3  # the mask may flip only at p = 0.5
+        np.testing.assert_allclose(b.velocity[:, sure], a.velocity[:, sure], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(onnx_stream._hidden, torch_stream._hidden.contiguous(), **TOLERANCE)
+
+
+def test_point_order_does_not_matter(graph):
+    """The graph takes the points in any order (the voxel max-pool is order-free)."""
+    model, path = graph
+    s = _session(path)
+    _, inputs = _inputs(model, sweep(600, seed=5))
+    perm = torch.randperm(len(inputs.point_voxel), generator=torch.Generator().manual_seed(0))
+    shuffled = inputs._replace(point_features=inputs.point_features[perm], point_voxel=inputs.point_voxel[perm])
+    state = [np.zeros((1, model.config.hidden_channels, SMALL_GRID.H, SMALL_GRID.W), np.float32), np.eye(4)[None]]
+    a = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in inputs] + state)))
+    b = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in shuffled] + state)))
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=1e-6)
+
+
+def test_an_empty_sweep_runs_in_the_graph(graph):
+    """A sweep with no point in the grid runs through ONNX Runtime as through torch."""
+    model, _ = graph
+    far = np.full((3, 4), 100.0, np.float32)
+    a = MotionStream(model).step(far, _pose(0), 0)
+    b = MotionStream(model, runtime="onnxruntime").step(far, _pose(0), 0)
+    np.testing.assert_allclose(b.dynamic_prob, a.dynamic_prob, atol=1e-4)
+
+
+def test_the_export_is_cached_per_network(graph):
+    """A second engine for the same network loads the cached graph; another network gets its own."""
+    model, path = graph
+    stamp = path.stat().st_mtime_ns
+    OnnxStep(model, SMALL_GRID, threads=2)
+    assert path.stat().st_mtime_ns == stamp and len(list(path.parent.glob("*.onnx"))) == 1
+    other = small_model(Variant.RNN, seed=4)
+    assert _graph_key(other, SMALL_GRID) != _graph_key(model, SMALL_GRID)
+    assert _graph_key(model, SMALL_GRID.__class__.square(4.0)) != _graph_key(model, SMALL_GRID)
+
+
+def test_only_the_rnn_variant_exports():
+    """3Dconv, PCT and no-odo have no single-state streaming step to export: a ConfigError says so."""
+    for variant in (Variant.CONV3D, Variant.PCT, Variant.NO_ODO):
+        with pytest.raises(ConfigError, match="only the rnn variant"):
+            StreamingStep(small_model(variant))
+        with pytest.raises(ConfigError, match="rnn variant"):
+            MotionStream(small_model(variant), runtime="onnxruntime")
+
+
+def test_cli_export_writes_the_graph_with_the_checkpoint_named(tmp_path):
+    """`workbench export CKPT --format onnx -o OUT` writes a graph ONNX Runtime loads, naming its checkpoint."""
+    ckpt = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=1))
+    out = tmp_path / "small.onnx"
+    cmd = [sys.executable, "-m", "workbench.cli", "export", str(ckpt), "--format", "onnx", "-o", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == "" and done.stdout.startswith(f"wrote {out}")
+    meta = _session(out).get_modelmeta().custom_metadata_map
+    assert meta["checkpoint"] == "small.safetensors" and len(meta["checkpoint_sha256"]) == 64
+
+
+def test_export_refuses_to_replace_a_file_without_force(graph, tmp_path):
+    """export_onnx keeps an existing file unless force=True."""
+    model, _ = graph
+    target = tmp_path / "m.onnx"
+    target.write_bytes(b"keep")
+    with pytest.raises(OutputExistsError):
+        export_onnx(model, target)
+    assert target.read_bytes() == b"keep"
+
+
+def test_a_missing_onnxruntime_names_the_extra(tmp_path):
+    """Without onnxruntime installed, asking for it is a ConfigError naming the onnx extra."""
+    code = (
+        "import sys; sys.modules['onnxruntime'] = None\n"
+        "from tests.model_helpers import small_model\n"
+        "from workbench.errors import ConfigError\n"
+        "from workbench.model import MotionStream\n"
+        "try:\n"
+        "    MotionStream(small_model(), runtime='onnxruntime')\n"
+        "except ConfigError as e:\n"
+        "    print(e)\n")
+    env = {**os.environ, "WORKBENCH_CACHE_DIR": str(tmp_path)}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                          cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert "motion-workbench[onnx]" in done.stdout, done.stderr

@@ -1,0 +1,117 @@
+"""Which engine runs the network's streaming step: torch, or the exported graph in ONNX Runtime.
+
+`OnnxStep` runs `export.StreamingStep` as an ONNX Runtime session. The graph is exported once
+per network and grid and kept in a cache folder (`cache_dir()`), keyed by a hash of the weights,
+the config, the grid and the exporter's versions, so a later run only loads it.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import json
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.errors import ConfigError
+from workbench.grid import GridConfig
+from workbench.model.amdnet import AMDNet, AMDNetOutput
+from workbench.model.export import INPUT_NAMES, onnx_bytes, step_inputs
+from workbench.model.voxelize import Voxels
+
+__all__ = ["Runtime", "OnnxStep", "cache_dir", "require_onnxruntime"]
+
+EXTRA_HINT = "pip install 'motion-workbench[onnx]'"
+_FORMAT = "streaming-step/1"  # bump when the graph's inputs, outputs or contents change
+_LOCK = threading.Lock()
+_SESSIONS: dict[tuple[str, int], object] = {}  # (graph key, threads) -> session, per process
+
+
+class Runtime(str, enum.Enum):
+    TORCH = "torch"
+    ONNXRUNTIME = "onnxruntime"
+
+
+def require_onnxruntime():
+    """The `onnxruntime` module, or a ConfigError that names the extra to install."""
+    try:
+        import onnxruntime
+    except ImportError as e:
+        raise ConfigError(f"--runtime onnxruntime needs the onnx extra: {EXTRA_HINT} ({e})") from e
+    return onnxruntime
+
+
+def cache_dir() -> Path:
+    """Where exported graphs are kept: $WORKBENCH_CACHE_DIR, else $XDG_CACHE_HOME/motion-workbench
+    (~/.cache/motion-workbench), in an `onnx` folder."""
+    root = os.environ.get("WORKBENCH_CACHE_DIR")
+    if root is None:
+        root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "motion-workbench"
+    return Path(root) / "onnx"
+
+
+def _graph_key(model: AMDNet, grid: GridConfig) -> str:
+    h = hashlib.sha256()
+    versions = {"format": _FORMAT, "torch": torch.__version__}
+    h.update(json.dumps([model.config.to_dict(), grid.__dict__, versions], sort_keys=True).encode())
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _cached_graph(model: AMDNet, grid: GridConfig, key: str, folder: Path) -> Path:
+    path = folder / f"amdnet-{key[:24]}.onnx"
+    if not path.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp"
+        tmp.write_bytes(onnx_bytes(model, grid=grid))
+        tmp.replace(path)  # atomic: concurrent workers each write their own temp, one wins
+    return path
+
+
+class OnnxStep:
+    """AMDNet-RNN's streaming step in ONNX Runtime (CPU), with the torch step's inputs and outputs.
+
+    `step(voxels, hidden_prev, curr_from_prev)`: a batch-1 `Voxels`, the previous hidden state
+    (1, C_h, H, W) or None (a fresh state), the (1, 4, 4) float64 `curr_from_prev` or None ->
+    (hidden (1, C_h, H, W), AMDNetOutput), torch tensors on the CPU.
+    `threads`: ONNX Runtime's intra-op threads (default: torch's current thread count).
+    `graph`: an ONNX file with the exported step's inputs and outputs (e.g. a quantised copy) to
+    run instead of the cached export of `model`.
+    """
+
+    def __init__(self, model: AMDNet, grid: GridConfig | None = None, *, threads: int | None = None,
+                 folder: Path | None = None, graph: str | Path | None = None):
+        ort = require_onnxruntime()
+        self.grid = grid if grid is not None else model.config.grid
+        self.hidden_channels = model.config.hidden_channels
+        threads = int(threads or torch.get_num_threads())
+        key = _graph_key(model, self.grid) if graph is None else f"file:{Path(graph).resolve()}"
+        with _LOCK:
+            session = _SESSIONS.get((key, threads))
+            if session is None:
+                path = _cached_graph(model, self.grid, key, folder or cache_dir()) if graph is None else Path(graph)
+                options = ort.SessionOptions()
+                options.intra_op_num_threads = threads
+                options.inter_op_num_threads = 1
+                options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+                session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+                _SESSIONS[(key, threads)] = session
+        self.session = session
+
+    def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
+             curr_from_prev: torch.Tensor | None) -> tuple[torch.Tensor, AMDNetOutput]:
+        g = self.grid
+        if hidden_prev is None:  # a fresh state: zeros, warped by anything
+            hidden_prev = torch.zeros(1, self.hidden_channels, g.H, g.W)
+            curr_from_prev = None
+        matrix = np.eye(4)[None] if curr_from_prev is None else curr_from_prev.detach().cpu().double().numpy()
+        feeds = [t.cpu().numpy() for t in step_inputs(voxels, g)]
+        feeds += [np.ascontiguousarray(hidden_prev.detach().cpu().float().numpy()), matrix]
+        hidden, velocity, seg_logit = self.session.run(None, dict(zip(INPUT_NAMES, feeds)))
+        return torch.from_numpy(hidden), AMDNetOutput(torch.from_numpy(velocity), torch.from_numpy(seg_logit))
