@@ -58,6 +58,7 @@ class RigidConfig:
     min_range_m: float = 2.5  # the ego's own body
     min_points: int = 10
     cluster_dilation_cells: int = 1
+    trim_static_points: bool = True  # of an accepted cluster, points only zero motion explains
     max_extent_m: float = 20.0
     max_bottom_m: float = 0.8
     still_m: float = 0.25  # a cluster with fewer than `still_fraction` of its points farther
@@ -75,7 +76,7 @@ class RigidConfig:
     # better than zero motion does, by these margins (a mover sliding along its own side, or a
     # slow one, beats zero motion only at its ends).
     proposal_ratio: float = 0.95
-    proposal_gain: float = 0.02
+    proposal_gain: float = 0.05
     proposal_min_inliers: float = 0.3
     proposal_prob: float = 0.3  # the network's dynamic probability that makes a point a proposal
     max_yaw_deg: float = 15.0
@@ -224,9 +225,16 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         v = ((cp[:, :2] - back[:, :2]) / dt_s).astype(np.float32)
         if float(np.hypot(*v.mean(axis=0))) < c.min_speed_mps:
             continue
+        moves = np.ones(len(ci), bool)
+        if c.trim_static_points:
+            # A point that only zero motion explains (a wall, a parked car joined to the mover's
+            # cluster) stays static; one that both explain (a side sliding along itself) moves.
+            d_zero, _ = pp_tree.query(cp, k=1, distance_upper_bound=c.inlier_m)
+            d_moved, _ = pp_tree.query(back, k=1, distance_upper_bound=c.inlier_m)
+            moves = ~(np.isfinite(d_zero) & ~np.isfinite(d_moved))
         accepted += 1
-        velocity[ci] = v
-        dynamic[ci] = True
+        velocity[ci[moves]] = v[moves]
+        dynamic[ci[moves]] = True
     return RigidResult(velocity, dynamic, len(ids), fitted, accepted)
 
 
