@@ -41,6 +41,7 @@ from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
 from workbench.methods import Method, MotionCheck, StaticStream, published_tracker
+from workbench.model.runtime import Runtime
 from workbench.objects import ObjectConfig
 from workbench.odometry import EgoMotion, EgoMotionConfig, PoseMode
 from workbench.rigid import RigidConfig
@@ -72,6 +73,7 @@ class AnnotateConfig:
     torch_threads: int | None = None  # set for the call (then restored); None: leave torch's
     max_gap_ns: int = 300_000_000
     device: str = "cpu"
+    runtime: Runtime = Runtime.TORCH  # the network's engine (`workbench.model.runtime`)
     grid: GridConfig | None = None  # None: the model's own grid
     objects: ObjectConfig = ObjectConfig()
     tracker: TrackerConfig = TrackerConfig()
@@ -208,7 +210,8 @@ def annotate_log(
     log, ego = _open_with_poses(source, config, t0)
     if method.uses_network:
         grid = config.grid or model.config.grid
-        stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns)
+        stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns,
+                              runtime=config.runtime)
         adapter = InputAdapter(model.config.point_features)
     else:
         grid = config.grid or GridConfig()

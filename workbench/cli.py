@@ -57,6 +57,19 @@ def _sweeps_points(s) -> str:
     return f"{_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')}{span}"
 
 
+_RUNTIME_HELP = ("The network's engine: torch, or onnxruntime (the exported graph; needs the onnx "
+                 "extra, pip install 'motion-workbench[onnx]').")
+
+
+def _runtime(value: str):
+    from workbench.model.runtime import Runtime
+
+    try:
+        return Runtime(value)
+    except ValueError:
+        raise typer.BadParameter(f"--runtime must be torch or onnxruntime, got {value!r}")
+
+
 def _print_version(value: bool) -> None:
     if value:
         typer.echo(__version__)
@@ -122,6 +135,7 @@ def annotate_cmd(
     start: Optional[float] = typer.Option(None, "--start", help="Seconds after the log start."),
     end: Optional[float] = typer.Option(None, "--end", help="Seconds after the log start."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    runtime: str = typer.Option("torch", "--runtime", help=_RUNTIME_HELP),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                           help="torch threads (default: all cores but 1-3, e.g. 1 of 2, 6 of 8)."),
@@ -186,7 +200,8 @@ def annotate_cmd(
                             end_s=end, untwist=not no_untwist, no_ego_motion=no_ego_motion,
                             encoding=enc, device=device, compression=choices[compression],
                             torch_threads=threads or default_torch_threads(),
-                            method=chosen, ego_motion=EgoMotionConfig(mode=pose_mode))
+                            method=chosen, ego_motion=EgoMotionConfig(mode=pose_mode),
+                            runtime=_runtime(runtime))
     with annotate_progress(enabled=not quiet and not json_summary) as progress:
         summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
                                rrd_path=rrd, progress=progress)
@@ -580,6 +595,7 @@ def batch_cmd(
     pose_source: Optional[str] = typer.Option(None, "--pose-source", help="'tf' or a pose topic (auto)."),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N (local engine)."),
+    runtime: str = typer.Option("torch", "--runtime", help=_RUNTIME_HELP),
     job_timeout: Optional[float] = typer.Option(
         None, "--job-timeout", help="Seconds one log may take on a worker before the worker is "
                                     "killed and the log retried, then quarantined (default: none)."),
@@ -616,7 +632,7 @@ def batch_cmd(
         raise typer.BadParameter(f"--engine must be local or ray and --encoding foxglove or "
                                  f"ros2, got {engine!r} and {encoding!r}")
     annotate = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, encoding=enc,
-                              device=device)
+                              device=device, runtime=_runtime(runtime))
     config = BatchConfig(out=out, workers=workers, engine=kind, address=address,
                          weights=None if weights is None else str(weights),
                          annotate=annotate, retry_failed=retry_failed, force=force,

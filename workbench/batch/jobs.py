@@ -20,8 +20,8 @@ __all__ = ["Status", "ErrorKind", "Job", "JobOutcome", "job_key", "output_name",
 
 OUTPUT_SUFFIX = ".motion.mcap"
 SIDECAR_SUFFIX = ".done.json"
-# Fields that choose where the work runs, not what it computes.
-_NOT_IN_KEY = ("device",)
+# Fields that choose where the work runs, not what it computes (the runtimes agree within 1e-4).
+_NOT_IN_KEY = ("device", "runtime")
 
 
 class Status(str, enum.Enum):

@@ -87,25 +87,38 @@ class OnnxStep:
 
     def __init__(self, model: AMDNet, grid: GridConfig | None = None, *, threads: int | None = None,
                  folder: Path | None = None, graph: str | Path | None = None):
-        ort = require_onnxruntime()
+        self._ort = require_onnxruntime()
         self.grid = grid if grid is not None else model.config.grid
         self.hidden_channels = model.config.hidden_channels
-        threads = int(threads or torch.get_num_threads())
-        key = _graph_key(model, self.grid) if graph is None else f"file:{Path(graph).resolve()}"
+        self.threads = threads
+        if graph is None:
+            self._key = _graph_key(model, self.grid)
+            self.path = _cached_graph(model, self.grid, self._key, folder or cache_dir())
+        else:
+            self.path = Path(graph)
+            self._key = f"file:{self.path.resolve()}"
+
+    @property
+    def session(self):
+        """This graph's session for `threads` (default: torch's thread count when first asked,
+        so a caller's `torch.set_num_threads` applies as it does to torch)."""
+        threads = int(self.threads or torch.get_num_threads())
         with _LOCK:
-            session = _SESSIONS.get((key, threads))
+            session = _SESSIONS.get((self._key, threads))
             if session is None:
-                path = _cached_graph(model, self.grid, key, folder or cache_dir()) if graph is None else Path(graph)
+                ort = self._ort
                 options = ort.SessionOptions()
                 options.intra_op_num_threads = threads
                 options.inter_op_num_threads = 1
                 options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-                session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-                _SESSIONS[(key, threads)] = session
-        self.session = session
+                session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+                _SESSIONS[(self._key, threads)] = session
+        self.threads = threads
+        return session
 
-    def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
-             curr_from_prev: torch.Tensor | None) -> tuple[torch.Tensor, AMDNetOutput]:
+    def feeds(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
+              curr_from_prev: torch.Tensor | None) -> dict[str, np.ndarray]:
+        """The graph's inputs by name for `step`'s arguments (also what a calibration set holds)."""
         g = self.grid
         if hidden_prev is None:  # a fresh state: zeros, warped by anything
             hidden_prev = torch.zeros(1, self.hidden_channels, g.H, g.W)
@@ -113,5 +126,9 @@ class OnnxStep:
         matrix = np.eye(4)[None] if curr_from_prev is None else curr_from_prev.detach().cpu().double().numpy()
         feeds = [t.cpu().numpy() for t in step_inputs(voxels, g)]
         feeds += [np.ascontiguousarray(hidden_prev.detach().cpu().float().numpy()), matrix]
-        hidden, velocity, seg_logit = self.session.run(None, dict(zip(INPUT_NAMES, feeds)))
+        return dict(zip(INPUT_NAMES, feeds))
+
+    def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
+             curr_from_prev: torch.Tensor | None) -> tuple[torch.Tensor, AMDNetOutput]:
+        hidden, velocity, seg_logit = self.session.run(None, self.feeds(voxels, hidden_prev, curr_from_prev))
         return torch.from_numpy(hidden), AMDNetOutput(torch.from_numpy(velocity), torch.from_numpy(seg_logit))

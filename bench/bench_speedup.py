@@ -1,0 +1,149 @@
+"""Side by side against a checkout of an earlier commit: the model step at 120k points, its
+voxelise and VFE stages, and the whole `workbench annotate` process on the demo log, as ratios.
+
+    git worktree add /tmp/base COMMIT          # the code to compare against
+    .venv/bin/python bench/bench_speedup.py --baseline /tmp/base [--threads 2] [--reps 8]
+        [--rounds 3] [--annotate-rounds 3] [--skip-model] [--skip-annotate]
+
+Every figure comes from a fresh child interpreter run in one tree (its own `workbench` first
+on the path), and the children alternate round by round (baseline, torch, onnxruntime), so a
+CPU shared with other jobs slows all alike; figures are medians over rounds of each child's
+median. Model step: `MotionStream.step` with the shipped weights on the KITTI sweeps (~124k
+points; a 10 m/s, turning pose each step) at `--threads` torch / ONNX Runtime threads, after 3
+warm-up steps. Stages (torch paths): `voxelise` is `AMDNet.voxelize`, `VFE` is `AMDNet.encode`
+as bench/bench_model.py times them (it includes the two 3x3 convs, timed alone too, so the
+points-to-BEV part is `VFE - 3x3 convs`). Annotate: wall time of the whole
+`workbench annotate examples/demo.mcap` process (start-up, imports and model load included) at
+the CLI's defaults; sweeps/s = sweeps / wall. The graph cache is warmed once before timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KITTI = ROOT.parent / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
+DEMO = ROOT / "examples" / "demo.mcap"
+
+_STEP_CHILD = r"""
+import json, sys, time
+import numpy as np, torch
+from pathlib import Path
+threads, reps, runtime, folder = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+torch.set_num_threads(threads)
+from workbench.model import MotionStream, load_default_model
+model, _ = load_default_model()
+stream = MotionStream(model) if runtime == "baseline" else MotionStream(model, runtime=runtime)
+sweeps = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in sorted(Path(folder).glob("*.bin"))]
+def pose(t):
+    yaw = 0.02 * t
+    m = np.eye(4)
+    m[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    m[:2, 3] = [1.0 * t, 0.05 * t]
+    return m
+net, grid = stream.model, stream.grid
+enc = net.encoder
+dense = torch.rand(1, enc.out_channels, grid.H, grid.W).contiguous(memory_format=torch.channels_last)
+out = {"step": [], "voxelise": [], "vfe": [], "convs": []}
+with torch.inference_mode():
+    for t in range(3 + reps):
+        pts = sweeps[t % len(sweeps)]
+        a = time.perf_counter(); stream.step(pts, pose(t), t * 100_000_000); b = time.perf_counter()
+        x = torch.from_numpy(pts)
+        c = time.perf_counter(); v = net.voxelize(x, torch.zeros(len(x), dtype=torch.int64), grid, 1)
+        d = time.perf_counter(); net.encode(v, 1, grid); e = time.perf_counter()
+        enc.convs(dense); f = time.perf_counter()
+        if t >= 3:
+            for k, dt in zip(out, (b - a, d - c, e - d, f - e)):
+                out[k].append(dt * 1e3)
+print(json.dumps({k: float(np.median(v)) for k, v in out.items()}))
+"""
+
+
+def _child_env(tree: Path, cache: Path) -> dict:
+    return {**os.environ, "PYTHONPATH": str(tree), "WORKBENCH_CACHE_DIR": str(cache)}
+
+
+def _step(tree: Path, runtime: str, args, cache: Path) -> dict:
+    done = subprocess.run([sys.executable, "-c", _STEP_CHILD, str(args.threads), str(args.reps), runtime,
+                           str(KITTI)], cwd=tree, env=_child_env(tree, cache), capture_output=True,
+                          text=True, timeout=900)
+    if done.returncode:
+        raise SystemExit(f"{tree} {runtime}: {done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _annotate(tree: Path, runtime: str | None, out: Path, cache: Path) -> tuple[float, int]:
+    cmd = [sys.executable, "-m", "workbench.cli", "annotate", str(DEMO), "-o", str(out), "--force", "--json"]
+    cmd += [] if runtime is None else ["--runtime", runtime]
+    start = time.perf_counter()
+    done = subprocess.run(cmd, cwd=tree, env=_child_env(tree, cache), capture_output=True, text=True,
+                          timeout=900)
+    wall = time.perf_counter() - start
+    if done.returncode:
+        raise SystemExit(f"{tree} annotate {runtime}: {done.stderr[-2000:]}")
+    text = done.stdout
+    return wall, int(json.loads(text[text.index("{"):])["sweeps"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--baseline", type=Path, required=True, help="a checkout of the code to compare against")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--annotate-rounds", type=int, default=3)
+    ap.add_argument("--skip-model", action="store_true")
+    ap.add_argument("--skip-annotate", action="store_true")
+    args = ap.parse_args()
+    base = args.baseline.resolve()
+    print(f"baseline {base}, current {ROOT}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "cache"
+        subprocess.run([sys.executable, "-c", "from workbench.model import MotionStream, load_default_model; "
+                        "MotionStream(load_default_model()[0], runtime='onnxruntime')"],
+                       cwd=ROOT, env=_child_env(ROOT, cache), check=True, capture_output=True)
+        if not args.skip_model:
+            runs = {"baseline": [], "torch": [], "onnxruntime": []}
+            for _ in range(args.rounds):
+                for name in runs:
+                    tree = base if name == "baseline" else ROOT
+                    runs[name].append(_step(tree, name, args, cache))
+            med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
+            ref = med["baseline"]["step"]
+            print(f"\nmodel step, KITTI sweeps (~124k points), {args.threads} threads, ms "
+                  f"(median of {args.rounds} rounds x {args.reps} steps):")
+            print(f"{'':12s} {'step':>8s} {'ratio':>7s} {'voxelise':>9s} {'VFE':>7s} {'3x3 convs':>10s} "
+                  f"{'voxelise+VFE':>13s} {'  without convs':>15s}")
+            for n, m in med.items():
+                both = m["voxelise"] + m["vfe"]
+                stages = (f"{m['voxelise']:9.1f} {m['vfe']:7.1f} {m['convs']:10.1f} {both:13.1f} "
+                          f"{both - m['convs']:15.1f}") if n != "onnxruntime" else "  (inside the graph)"
+                print(f"{n:12s} {m['step']:8.1f} {ref / m['step']:6.2f}x {stages}")
+        if not args.skip_annotate:
+            walls = {"baseline": [], "torch": [], "onnxruntime": []}
+            sweeps = 0
+            for _ in range(args.annotate_rounds):
+                for name in walls:
+                    tree, runtime = (base, None) if name == "baseline" else (ROOT, name)
+                    wall, sweeps = _annotate(tree, runtime, Path(tmp) / f"{name}.motion.mcap", cache)
+                    walls[name].append(wall)
+            ref = statistics.median(walls["baseline"])
+            print(f"\nworkbench annotate {DEMO.name} ({sweeps} sweeps), whole process, CLI defaults "
+                  f"(median of {args.annotate_rounds}; min in brackets):")
+            for n, w in walls.items():
+                m = statistics.median(w)
+                print(f"{n:12s} {m:6.2f} s [{min(w):6.2f}]  {sweeps / m:5.2f} sweeps/s  {ref / m:5.2f}x")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
