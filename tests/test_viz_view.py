@@ -157,3 +157,14 @@ def test_screenshot_shows_the_frame_asked_for(tmp_path):
     out = screenshot(tmp_path / "a.rrd", tmp_path / "a.png", frame=2, window_size="640x360")
     shown, others = hue_pixels(out, 2), [hue_pixels(out, k) for k in (0, 1)]
     assert shown > 5_000 and max(others) < shown / 10, (shown, others)
+
+
+@pytest.mark.parametrize("name", ["drive.bag", "drive.db3", "rosbag2_folder"])
+def test_viewing_a_bag_says_to_annotate_it_first(tmp_path, name):
+    """A bag or a rosbag2 log has no motion channels yet: the error says how to get them."""
+    from viz.view import view
+
+    path = tmp_path / name
+    path.mkdir() if "." not in name else path.write_bytes(b"#ROSBAG V2.0\n")
+    with pytest.raises(InputError, match="workbench annotate"):
+        view(path)

@@ -112,6 +112,11 @@ def view(path: str | os.PathLike, *, web: bool = False, bind: str = "127.0.0.1",
     screenshot shows (default: the one with the most moving objects).
     """
     path = Path(path)
+    if path.is_dir() or path.suffix.lower() in (".bag", ".db3"):
+        kind = "a ROS 1 bag" if path.suffix.lower() == ".bag" else "a rosbag2 log"
+        raise InputError(f"{path} is {kind}, not annotated yet: `workbench annotate {path}` "
+                         f"writes an annotated .motion.mcap (every message of the bag plus the "
+                         f"motion channels), which `workbench view` shows")
     if not path.is_file():
         raise InputError(f"expected an .rrd or an annotated .mcap file, {path} does not exist")
     suffix = path.suffix.lower()
@@ -132,7 +137,9 @@ def view(path: str | os.PathLike, *, web: bool = False, bind: str = "127.0.0.1",
             rrd = Path(d) / (path.stem + ".rrd")
             n = render_motion_mcap(path, rrd, config=config)
             if n == 0:
-                raise InputError(f"{path}: no /motion/* frames in the chosen range")
+                raise InputError(f"{path}: no /motion/* frames in the chosen range (a log "
+                                 f"that is not annotated has none: `workbench annotate {path}` "
+                                 f"first)")
         if screenshot_to is not None:
             return screenshot(rrd, screenshot_to, frame=frame, window_size=window_size)
         read_recording(rrd)
