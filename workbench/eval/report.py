@@ -105,10 +105,15 @@ def _objects_markdown(result: EvalResult) -> list[str]:
     from workbench.tracking import TrackerConfig
 
     cfg = next(r.objects.config for r in result.methods.values() if r.objects)
+    from workbench.methods import Method, published_tracker
+
     min_hits = TrackerConfig().min_hits  # annotate's (`AnnotateConfig.tracker`)
-    # The first `min_history` sweeps detect nothing (no motion seen yet), then a track needs
-    # `min_hits` detections: the first sweep that can hold an object is number min_history + min_hits.
+    checked_hits = published_tracker(Method.HYBRID, TrackerConfig()).min_hits
+    # The network alone detects nothing in the first `min_history` sweeps (too little motion
+    # seen), then a track needs `min_hits` detections; the checked methods detect from the
+    # second sweep (one earlier sweep to fit against) and confirm at `checked_hits`.
     silent = ObjectConfig().min_history + min_hits - 1
+    checked_silent = 1 + checked_hits - 1
     lines = [
         "",
         "Moving objects and tracks (what annotate publishes) against the ground-truth boxes:",
@@ -132,9 +137,11 @@ def _objects_markdown(result: EvalResult) -> list[str]:
         "count neither way. MOTA = "
         "1 - (misses + false positives + ID switches) / mover-sweeps; tracks per mover = distinct "
         f"track ids matched to one ground-truth object; mostly tracked / lost: matched in >= "
-        f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps. Annotate publishes a "
-        f"track once it has {min_hits} detections, and a sweep without history has none, so a "
-        f"log's first {silent} sweeps have no objects.",
+        f"{cfg.mostly_tracked:g} / < {cfg.mostly_lost:g} of its sweeps. With the network alone "
+        f"annotate publishes a track once it has {min_hits} detections and detects nothing "
+        f"before {ObjectConfig().min_history} earlier sweeps, so a log's first {silent} sweeps "
+        f"have no objects; with the rigid check (hybrid, rigid) a track is published at "
+        f"detection {checked_hits}, from sweep {checked_silent + 1} on.",
     ]
     return lines
 
