@@ -103,7 +103,8 @@ def main() -> None:
     t = time.perf_counter()
     config = TrainConfig(steps=args.steps, batch_size=args.batch, num_sweeps=sweeps,
                          crop_m=crop_m, lr=args.lr, lr_step_steps=max(1, args.steps * 2 // 3),
-                         loss_sweeps=min(4, sweeps - 1), checkpoint_every_steps=max(1, args.steps // 10),
+                         loss_sweeps=min(4, sweeps - 1),
+                         checkpoint_every_steps=max(1, args.steps // 10),
                          device=args.device, labels=LabelSet.PSEUDO,
                          cache_dir=str(args.out / "cache"))
     run = args.out / "run"

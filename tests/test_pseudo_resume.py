@@ -89,7 +89,7 @@ def _truncated(src: Path, path: Path) -> Path:
 
 
 def test_bad_inputs_are_named_and_the_other_logs_go_on(drives, tmp_path):
-    """No LiDAR, a truncated log, unrefinable poses: each an error naming it; the good log is done."""
+    """Bad logs (no LiDAR, truncated, unrefinable poses) are named; the good one is done."""
     bad = tmp_path / "bad"
     bad.mkdir()
     no_lidar = _no_lidar(bad / "no-lidar.mcap")

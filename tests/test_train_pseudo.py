@@ -83,8 +83,9 @@ def test_labels_gt_refuses_a_sidecar_and_pseudo_a_labelled_log(data, tmp_path):
 
 def _labels(rng, B, H, W) -> Labels:
     known = torch.from_numpy(rng.random((B, H, W)) < 0.3)
-    return Labels(velocity=torch.from_numpy(rng.normal(size=(B, 2, H, W)).astype(np.float32)) * known,
-                  known=known, dynamic=(known & torch.from_numpy(rng.random((B, H, W)) < 0.5)).float(),
+    velocity = torch.from_numpy(rng.normal(size=(B, 2, H, W)).astype(np.float32)) * known
+    dynamic = (known & torch.from_numpy(rng.random((B, H, W)) < 0.5)).float()
+    return Labels(velocity=velocity, known=known, dynamic=dynamic,
                   ignore=torch.from_numpy(rng.random((B, H, W)) < 0.1),
                   background=~known)
 

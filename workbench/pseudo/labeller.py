@@ -105,7 +105,6 @@ def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
     """Write the pseudo-labels of `log_path` to the sidecar `out_path` (atomically: nothing at
     `out_path` unless the whole log was labelled). See the module docstring for errors."""
     from readers.bags import open_source
-    from readers.log import MissingPose
     from readers.writer import LogWriter
     from workbench import __version__
     from workbench.grid import GridConfig

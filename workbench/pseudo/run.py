@@ -85,11 +85,10 @@ def pseudo_label(srcs: Sequence[str], out: str | os.PathLike,
     """Pseudo-label every log of `srcs` into the folder `out` (module docstring); `on_job` is
     called with each job's row as it finishes or is skipped."""
     from workbench import __version__
-    from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status, sidecar_name
+    from workbench.batch.jobs import ErrorKind, Job, Status, sidecar_name
     from workbench.batch.ledger import Ledger
-    from workbench.batch.sources import is_s3, sha256_of, stamp_of
-    from workbench.batch.sources import resolve_sources
-    from workbench.batch.store import LocalStore, file_sha256
+    from workbench.batch.sources import is_s3, resolve_sources, sha256_of, stamp_of
+    from workbench.batch.store import LocalStore
 
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
