@@ -261,8 +261,8 @@ def view_cmd(
 
 @app.command("train")
 def train_cmd(
-    logs: list[Path] = typer.Argument(..., help="Training MCAP logs (with a /gt boxes channel), "
-                                                "or pseudo-label sidecars (--labels pseudo|mixed)."),
+    logs: list[Path] = typer.Argument(..., help="Training MCAP logs (with a /gt boxes "
+                                                "channel), or pseudo-label sidecars."),
     out: Path = typer.Option(..., "-o", "--out", help="Run folder: checkpoints, loss log, cache."),
     labels: str = typer.Option(
         "gt", "--labels",
