@@ -14,7 +14,9 @@ warm-up steps. Stages (torch paths): `voxelise` is `AMDNet.voxelize`, `VFE` is `
 as bench/bench_model.py times them (it includes the two 3x3 convs, timed alone too, so the
 points-to-BEV part is `VFE - 3x3 convs`). Annotate: wall time of the whole
 `workbench annotate examples/demo.mcap` process (start-up, imports and model load included) at
-the CLI's defaults; sweeps/s = sweeps / wall. The graph cache is warmed once before timing.
+the CLI's defaults; sweeps/s = sweeps / wall, and sweeps per core-hour from the process's CPU
+time (user + sys, all threads). The graph cache is warmed once before timing. `--cpu-clock`
+times the model step in thread CPU time at `--threads 1`, which other jobs do not inflate.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -38,6 +41,7 @@ import json, sys, time
 import numpy as np, torch
 from pathlib import Path
 threads, reps, runtime, folder = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+clock = time.thread_time if sys.argv[5] == "cpu" else time.perf_counter
 torch.set_num_threads(threads)
 from workbench.model import MotionStream, load_default_model
 model, _ = load_default_model()
@@ -56,11 +60,11 @@ out = {"step": [], "voxelise": [], "vfe": [], "convs": []}
 with torch.inference_mode():
     for t in range(3 + reps):
         pts = sweeps[t % len(sweeps)]
-        a = time.perf_counter(); stream.step(pts, pose(t), t * 100_000_000); b = time.perf_counter()
+        a = clock(); stream.step(pts, pose(t), t * 100_000_000); b = clock()
         x = torch.from_numpy(pts)
-        c = time.perf_counter(); v = net.voxelize(x, torch.zeros(len(x), dtype=torch.int64), grid, 1)
-        d = time.perf_counter(); net.encode(v, 1, grid); e = time.perf_counter()
-        enc.convs(dense); f = time.perf_counter()
+        c = clock(); v = net.voxelize(x, torch.zeros(len(x), dtype=torch.int64), grid, 1)
+        d = clock(); net.encode(v, 1, grid); e = clock()
+        enc.convs(dense); f = clock()
         if t >= 3:
             for k, dt in zip(out, (b - a, d - c, e - d, f - e)):
                 out[k].append(dt * 1e3)
@@ -74,24 +78,28 @@ def _child_env(tree: Path, cache: Path) -> dict:
 
 def _step(tree: Path, runtime: str, args, cache: Path) -> dict:
     done = subprocess.run([sys.executable, "-c", _STEP_CHILD, str(args.threads), str(args.reps), runtime,
-                           str(KITTI)], cwd=tree, env=_child_env(tree, cache), capture_output=True,
+                           str(KITTI), "cpu" if args.cpu_clock else "wall"], cwd=tree, env=_child_env(tree, cache), capture_output=True,
                           text=True, timeout=900)
     if done.returncode:
         raise SystemExit(f"{tree} {runtime}: {done.stderr[-2000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _annotate(tree: Path, runtime: str | None, out: Path, cache: Path) -> tuple[float, int]:
+def _annotate(tree: Path, runtime: str | None, out: Path, cache: Path) -> tuple[float, float, int]:
+    """(wall s, CPU s of the whole process, sweeps)."""
     cmd = [sys.executable, "-m", "workbench.cli", "annotate", str(DEMO), "-o", str(out), "--force", "--json"]
     cmd += [] if runtime is None else ["--runtime", runtime]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(cmd, cwd=tree, env=_child_env(tree, cache), capture_output=True, text=True,
                           timeout=900)
     wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode:
         raise SystemExit(f"{tree} annotate {runtime}: {done.stderr[-2000:]}")
     text = done.stdout
-    return wall, int(json.loads(text[text.index("{"):])["sweeps"])
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, int(json.loads(text[text.index("{"):])["sweeps"])
 
 
 def main() -> None:
@@ -103,7 +111,12 @@ def main() -> None:
     ap.add_argument("--annotate-rounds", type=int, default=3)
     ap.add_argument("--skip-model", action="store_true")
     ap.add_argument("--skip-annotate", action="store_true")
+    ap.add_argument("--cpu-clock", action="store_true",
+                    help="model step in the child's thread CPU time (needs --threads 1): a figure that "
+                         "other jobs on a shared CPU do not inflate")
     args = ap.parse_args()
+    if args.cpu_clock and args.threads != 1:
+        ap.error("--cpu-clock needs --threads 1 (the clock sees one thread)")
     base = args.baseline.resolve()
     print(f"baseline {base}, current {ROOT}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,7 +132,8 @@ def main() -> None:
                     runs[name].append(_step(tree, name, args, cache))
             med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
             ref = med["baseline"]["step"]
-            print(f"\nmodel step, KITTI sweeps (~124k points), {args.threads} threads, ms "
+            clock = "thread CPU time" if args.cpu_clock else "wall time"
+            print(f"\nmodel step, KITTI sweeps (~124k points), {args.threads} threads, ms of {clock} "
                   f"(median of {args.rounds} rounds x {args.reps} steps):")
             print(f"{'':12s} {'step':>8s} {'ratio':>7s} {'voxelise':>9s} {'VFE':>7s} {'3x3 convs':>10s} "
                   f"{'voxelise+VFE':>13s} {'  without convs':>15s}")
@@ -130,18 +144,22 @@ def main() -> None:
                 print(f"{n:12s} {m['step']:8.1f} {ref / m['step']:6.2f}x {stages}")
         if not args.skip_annotate:
             walls = {"baseline": [], "torch": [], "onnxruntime": []}
+            cpus = {k: [] for k in walls}
             sweeps = 0
             for _ in range(args.annotate_rounds):
                 for name in walls:
                     tree, runtime = (base, None) if name == "baseline" else (ROOT, name)
-                    wall, sweeps = _annotate(tree, runtime, Path(tmp) / f"{name}.motion.mcap", cache)
+                    wall, cpu, sweeps = _annotate(tree, runtime, Path(tmp) / f"{name}.motion.mcap", cache)
                     walls[name].append(wall)
-            ref = statistics.median(walls["baseline"])
+                    cpus[name].append(cpu)
+            ref, ref_cpu = statistics.median(walls["baseline"]), statistics.median(cpus["baseline"])
             print(f"\nworkbench annotate {DEMO.name} ({sweeps} sweeps), whole process, CLI defaults "
-                  f"(median of {args.annotate_rounds}; min in brackets):")
+                  f"(median of {args.annotate_rounds}; min in brackets); CPU = user + sys of the process:")
             for n, w in walls.items():
-                m = statistics.median(w)
-                print(f"{n:12s} {m:6.2f} s [{min(w):6.2f}]  {sweeps / m:5.2f} sweeps/s  {ref / m:5.2f}x")
+                m, c = statistics.median(w), statistics.median(cpus[n])
+                print(f"{n:12s} wall {m:6.2f} s [{min(w):6.2f}]  {sweeps / m:5.2f} sweeps/s  {ref / m:5.2f}x   "
+                      f"CPU {c:6.2f} s [{min(cpus[n]):6.2f}]  {sweeps / c * 3600:7.0f} sweeps/core-hour  "
+                      f"{ref_cpu / c:5.2f}x")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -21,12 +21,13 @@ pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
 
-def test_onnxruntime_annotates_like_torch(tmp_path, monkeypatch):
+def test_onnxruntime_annotates_like_torch(tmp_path, tmp_path_factory, monkeypatch):
     """Same sweeps, same resets, grids within 1e-4 (masks compared where p is not at 0.5)."""
-    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path / "cache"))
+    # The graph cache and the network of test_model_export.py: one export for both files.
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "onnx-cache"))
     log = simulate_log(preset_config("demo", seed=1, duration_s=0.5), tmp_path / "drive.mcap")
     assert log.sweeps >= 4
-    weights = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=2))
+    weights = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=3))
     frames = {}
     for runtime in Runtime:
         config = AnnotateConfig(method=Method.AMDNET, runtime=runtime,

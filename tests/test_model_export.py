@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from readers.transforms import from_xyz_yaw
+from workbench import cli
 from workbench.errors import ConfigError, OutputExistsError
 from workbench.grid import curr_from_prev
 from workbench.model import MotionStream, Runtime, Variant, export_onnx, save_checkpoint
@@ -36,7 +37,7 @@ def _pose(t: int) -> np.ndarray:
 def graph(tmp_path_factory):
     """A small RNN model and its exported graph, which is also the engine cache's only entry."""
     model = small_model(Variant.RNN, seed=3)
-    cache = tmp_path_factory.mktemp("onnx-cache")
+    cache = tmp_path_factory.getbasetemp() / "onnx-cache"  # shared with test_annotate_runtime.py
     previous = os.environ.get("WORKBENCH_CACHE_DIR")
     os.environ["WORKBENCH_CACHE_DIR"] = str(cache)
     try:
@@ -158,14 +159,15 @@ def test_only_the_rnn_variant_exports():
             MotionStream(small_model(variant), runtime="onnxruntime")
 
 
-def test_cli_export_writes_the_graph_with_the_checkpoint_named(tmp_path):
+def test_cli_export_writes_the_graph_with_the_checkpoint_named(tmp_path, capsys):
     """`workbench export CKPT --format onnx -o OUT` writes a graph ONNX Runtime loads, naming its checkpoint."""
     ckpt = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=1))
     out = tmp_path / "small.onnx"
-    cmd = [sys.executable, "-m", "workbench.cli", "export", str(ckpt), "--format", "onnx", "-o", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    assert done.stderr == "" and done.stdout.startswith(f"wrote {out}")
+    with pytest.raises(SystemExit) as done:
+        cli.app(["export", str(ckpt), "--format", "onnx", "-o", str(out)], prog_name="workbench")
+    assert done.value.code == 0
+    printed = capsys.readouterr()
+    assert printed.err == "" and printed.out.startswith(f"wrote {out}")
     meta = _session(out).get_modelmeta().custom_metadata_map
     assert meta["checkpoint"] == "small.safetensors" and len(meta["checkpoint_sha256"]) == 64
 
