@@ -33,8 +33,8 @@ def test_onnxruntime_annotates_like_torch(tmp_path, tmp_path_factory, monkeypatc
         config = AnnotateConfig(method=Method.AMDNET, runtime=runtime,
                                 ego_motion=EgoMotionConfig(mode=PoseMode.LOGGED))
         got = []
-        annotate_log(tmp_path / "drive.mcap", tmp_path / f"{runtime.value}.motion.mcap", config=config,
-                     weights=weights, on_frame=lambda s, f: got.append(f))
+        annotate_log(tmp_path / "drive.mcap", tmp_path / f"{runtime.value}.motion.mcap",
+                     config=config, weights=weights, on_frame=lambda s, f: got.append(f))
         frames[runtime] = got
     a, b = frames[Runtime.TORCH], frames[Runtime.ONNXRUNTIME]
     assert len(a) == len(b) == log.sweeps
@@ -45,14 +45,16 @@ def test_onnxruntime_annotates_like_torch(tmp_path, tmp_path_factory, monkeypatc
 
 
 def test_the_runtime_is_not_part_of_a_batch_jobs_key():
-    """A batch resumed with the other runtime keeps its finished logs (outputs agree within 1e-4)."""
+    """A batch resumed with the other runtime keeps its finished logs (outputs agree to 1e-4)."""
     config = AnnotateConfig()
-    assert config_json(config) == config_json(dataclasses.replace(config, runtime=Runtime.ONNXRUNTIME))
+    other = dataclasses.replace(config, runtime=Runtime.ONNXRUNTIME)
+    assert config_json(config) == config_json(other)
 
 
 def test_cli_refuses_an_unknown_runtime(tmp_path, capsys):
     """`--runtime` takes torch or onnxruntime; anything else is a usage error naming both."""
     with pytest.raises(SystemExit) as e:
-        cli.app(["annotate", str(tmp_path / "x.mcap"), "--runtime", "tensorrt"], prog_name="workbench")
+        cli.app(["annotate", str(tmp_path / "x.mcap"), "--runtime", "tensorrt"],
+                prog_name="workbench")
     assert e.value.code == 2
     assert "torch or onnxruntime" in capsys.readouterr().err

@@ -60,12 +60,12 @@ def _session(path):
 def _inputs(model, points: np.ndarray):
     step = StreamingStep(model)
     pts = torch.from_numpy(points)
-    return step, step_inputs(step.net.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), SMALL_GRID, 1),
-                             SMALL_GRID)
+    voxels = step.net.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), SMALL_GRID, 1)
+    return step, step_inputs(voxels, SMALL_GRID)
 
 
 def test_the_graph_has_the_documented_inputs_and_outputs(graph):
-    """Inputs, outputs, their element types and the config in the metadata, as docs/export.md says."""
+    """Inputs, outputs, their element types and the config in the metadata, as docs say."""
     model, path = graph
     s = _session(path)
     assert tuple(i.name for i in s.get_inputs()) == INPUT_NAMES
@@ -91,11 +91,15 @@ def test_the_graph_equals_the_torch_step_over_a_driving_sequence(graph):
     with torch.no_grad():
         for t in range(4):
             _, inputs = _inputs(model, sweep(600, seed=t))
-            matrix = torch.from_numpy(curr_from_prev(_pose(t - 1), _pose(t))[None]) if t else torch.eye(4).double()[None]
+            matrix = torch.eye(4).double()[None]
+            if t:
+                matrix = torch.from_numpy(curr_from_prev(_pose(t - 1), _pose(t))[None])
             ref = step(*inputs, hidden_t, matrix)
-            got = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in inputs] + [hidden_o.numpy(), matrix.numpy()])))
+            feeds = [x.numpy() for x in inputs] + [hidden_o.numpy(), matrix.numpy()]
+            got = s.run(None, dict(zip(INPUT_NAMES, feeds)))
             for name, g, r in zip(OUTPUT_NAMES, got, ref):
-                torch.testing.assert_close(torch.from_numpy(g), r, **TOLERANCE, msg=f"{name} at sweep {t}")
+                torch.testing.assert_close(torch.from_numpy(g), r, **TOLERANCE,
+                                           msg=f"{name} at sweep {t}")
             hidden_t, hidden_o = ref[0], torch.from_numpy(got[0])
     assert float(hidden_t.abs().max()) > 0.1  # a state that carries something
 
@@ -103,7 +107,8 @@ def test_the_graph_equals_the_torch_step_over_a_driving_sequence(graph):
 def test_onnxruntime_stream_equals_the_torch_stream(graph):
     """MotionStream(runtime=onnxruntime) publishes the torch stream's grids, resets included."""
     model, _ = graph
-    torch_stream, onnx_stream = MotionStream(model), MotionStream(model, runtime=Runtime.ONNXRUNTIME)
+    torch_stream = MotionStream(model)
+    onnx_stream = MotionStream(model, runtime=Runtime.ONNXRUNTIME)
     times = [0, 1, 2, 3, 9, 10]  # a gap after the fourth sweep: both streams reset
     for t in times:
         pts = sweep(500, seed=t)
@@ -122,8 +127,10 @@ def test_point_order_does_not_matter(graph):
     s = _session(path)
     _, inputs = _inputs(model, sweep(600, seed=5))
     perm = torch.randperm(len(inputs.point_voxel), generator=torch.Generator().manual_seed(0))
-    shuffled = inputs._replace(point_features=inputs.point_features[perm], point_voxel=inputs.point_voxel[perm])
-    state = [np.zeros((1, model.config.hidden_channels, SMALL_GRID.H, SMALL_GRID.W), np.float32), np.eye(4)[None]]
+    shuffled = inputs._replace(point_features=inputs.point_features[perm],
+                               point_voxel=inputs.point_voxel[perm])
+    hidden = np.zeros((1, model.config.hidden_channels, SMALL_GRID.H, SMALL_GRID.W), np.float32)
+    state = [hidden, np.eye(4)[None]]
     a = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in inputs] + state)))
     b = s.run(None, dict(zip(INPUT_NAMES, [x.numpy() for x in shuffled] + state)))
     for x, y in zip(a, b):
@@ -151,7 +158,7 @@ def test_the_export_is_cached_per_network(graph):
 
 
 def test_only_the_rnn_variant_exports():
-    """3Dconv, PCT and no-odo have no single-state streaming step to export: a ConfigError says so."""
+    """3Dconv, PCT and no-odo have no single-state step to export: a ConfigError says so."""
     for variant in (Variant.CONV3D, Variant.PCT, Variant.NO_ODO):
         with pytest.raises(ConfigError, match="only the rnn variant"):
             StreamingStep(small_model(variant))
@@ -160,7 +167,7 @@ def test_only_the_rnn_variant_exports():
 
 
 def test_cli_export_writes_the_graph_with_the_checkpoint_named(tmp_path, capsys):
-    """`workbench export CKPT --format onnx -o OUT` writes a graph ONNX Runtime loads, naming its checkpoint."""
+    """`workbench export CKPT --format onnx -o OUT` writes a graph that names its checkpoint."""
     ckpt = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=1))
     out = tmp_path / "small.onnx"
     with pytest.raises(SystemExit) as done:
@@ -194,6 +201,6 @@ def test_a_missing_onnxruntime_names_the_extra(tmp_path):
         "except ConfigError as e:\n"
         "    print(e)\n")
     env = {**os.environ, "WORKBENCH_CACHE_DIR": str(tmp_path)}
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
-                          cwd=os.path.dirname(os.path.dirname(__file__)))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env=env, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert "motion-workbench[onnx]" in done.stdout, done.stderr

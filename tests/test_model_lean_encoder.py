@@ -21,13 +21,15 @@ GRID = GridConfig(-1.0, 1.0, -0.6, 0.6, 0.2, -1.0, 1.0, 0.5)  # 6 x 10 cells, 4 
 
 def _cloud(n: int = 400, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    xyz = torch.tensor([-1.3, -0.8, -1.3]) + torch.tensor([2.6, 1.6, 2.6]) * torch.rand(n, 3, generator=g)
-    return torch.cat([xyz, torch.rand(n, 1, generator=g)], 1), torch.randint(0, 2, (n,), generator=g)
+    lo, size = torch.tensor([-1.3, -0.8, -1.3]), torch.tensor([2.6, 1.6, 2.6])
+    xyz = lo + size * torch.rand(n, 3, generator=g)
+    batch = torch.randint(0, 2, (n,), generator=g)
+    return torch.cat([xyz, torch.rand(n, 1, generator=g)], 1), batch
 
 
 def _as_written(vfe: VoxelFeatureEncoder, features: torch.Tensor, point_voxel: torch.Tensor,
                 num_voxels: int) -> torch.Tensor:
-    """VoxelNet's layers as written: per-point Linear + BN + ReLU, concatenation with the voxel max."""
+    """VoxelNet's layers as written: per-point Linear + BN + ReLU, then [f, voxel max of f]."""
     x = features
     for layer in vfe.layers:
         x = layer(x, point_voxel, num_voxels)
@@ -83,7 +85,8 @@ def test_training_mode_keeps_the_layers_as_written_and_their_gradients():
     pts, b = _cloud()
     v = voxelize(pts, b, GRID, 2)
     out = vfe(v.sorted_features, v.sorted_voxel, v.num_voxels)
-    torch.testing.assert_close(out, _as_written(vfe, v.sorted_features, v.sorted_voxel, v.num_voxels))
+    ref = _as_written(vfe, v.sorted_features, v.sorted_voxel, v.num_voxels)
+    torch.testing.assert_close(out, ref)
     out.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in vfe.parameters())
 
@@ -109,9 +112,10 @@ def test_small_model_bev_features_equal_the_reference():
     model = small_model()
     pts = torch.from_numpy(sweep(2000, seed=3))
     with torch.no_grad():
-        got = model.encode(model.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), SMALL_GRID, 1),
-                           1, SMALL_GRID)
-        torch.testing.assert_close(got, _reference_bev(model, pts, SMALL_GRID), atol=1e-5, rtol=1e-5)
+        voxels = model.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), SMALL_GRID, 1)
+        got = model.encode(voxels, 1, SMALL_GRID)
+        ref = _reference_bev(model, pts, SMALL_GRID)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
 
 
 def test_shipped_weights_bev_features_equal_the_reference_on_a_full_sweep():
@@ -135,10 +139,12 @@ def test_shipped_weights_bev_features_equal_the_reference_on_a_full_sweep():
 
 def test_config_with_a_single_vfe_width_still_builds():
     """A VFE with no stacked layer (one width) runs in eval mode as in training."""
-    model = AMDNet(ModelConfig(grid=SMALL_GRID, vfe_channels=(6,), bev_channels=4, hidden_channels=4,
-                               backbone_width=4, fpn_channels=4, head_channels=4)).eval()
+    config = ModelConfig(grid=SMALL_GRID, vfe_channels=(6,), bev_channels=4, hidden_channels=4,
+                         backbone_width=4, fpn_channels=4, head_channels=4)
+    model = AMDNet(config).eval()
     pts = torch.from_numpy(sweep(300))
     with torch.no_grad():
-        got = model.encode(model.voxelize(pts, torch.zeros(300, dtype=torch.int64), SMALL_GRID, 1), 1,
-                           SMALL_GRID)
-        torch.testing.assert_close(got, _reference_bev(model, pts, SMALL_GRID), atol=1e-5, rtol=1e-5)
+        voxels = model.voxelize(pts, torch.zeros(300, dtype=torch.int64), SMALL_GRID, 1)
+        got = model.encode(voxels, 1, SMALL_GRID)
+        ref = _reference_bev(model, pts, SMALL_GRID)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)

@@ -432,7 +432,7 @@ def average_weights_cmd(
 
 @app.command("export")
 def export_cmd(
-    weights: Optional[Path] = typer.Argument(None, help="Checkpoint (default: the shipped weights)."),
+    weights: Optional[Path] = typer.Argument(None, help="Checkpoint (default: shipped)."),
     fmt: str = typer.Option("onnx", "--format", help="onnx (the only format for now)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx, "
                                                                  "or amdnet_rnn.onnx here)."),
@@ -453,16 +453,19 @@ def export_cmd(
     """
     if fmt != "onnx":
         raise typer.BadParameter(f"--format must be onnx, got {fmt!r}")
-    from workbench.model import checkpoint_sha256, default_weights_path, export_onnx, load_checkpoint
+    from workbench.model import (checkpoint_sha256, default_weights_path, export_onnx,
+                                 load_checkpoint)
 
     path = weights if weights is not None else default_weights_path()
     if out is None:
-        out = path.with_suffix(".onnx") if weights is not None else Path(path.with_suffix(".onnx").name)
+        out = path.with_suffix(".onnx") if weights is not None else Path(path.stem + ".onnx")
     model, _ = load_checkpoint(path)
     written = export_onnx(model, out, force=force,
-                          metadata={"checkpoint": path.name, "checkpoint_sha256": checkpoint_sha256(path)})
-    typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {model.config.variant.value}, "
-               f"grid {model.config.grid.H}x{model.config.grid.W})")
+                          metadata={"checkpoint": path.name,
+                                    "checkpoint_sha256": checkpoint_sha256(path)})
+    c = model.config
+    typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {c.variant.value}, "
+               f"grid {c.grid.H}x{c.grid.W})")
 
 
 @app.command("simulate")

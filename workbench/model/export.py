@@ -30,7 +30,8 @@ from workbench.model.voxelize import Voxels, voxelize
 __all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "OPSET", "StepInputs", "StreamingStep", "export_onnx",
            "onnx_bytes", "step_inputs"]
 
-INPUT_NAMES = ("point_features", "point_voxel", "voxel_slot", "column_cell", "hidden_prev", "curr_from_prev")
+INPUT_NAMES = ("point_features", "point_voxel", "voxel_slot", "column_cell", "hidden_prev",
+               "curr_from_prev")
 OUTPUT_NAMES = ("hidden", "velocity", "seg_logit")
 OPSET = 18  # ScatterElements with reduction="max" (the voxel max-pool) needs opset 18
 
@@ -78,15 +79,16 @@ class StreamingStep(nn.Module):
         self.net = optimize_for_inference(model)
         self.grid = g = grid if grid is not None else model.config.grid
         model.config.check_grid(g)
-        # `F.affine_grid`'s base grid (normalised x, y, 1 at the cell centres), as a constant, so that
-        # the graph samples with one MatMul (the exporter's decomposition of affine_grid is slow).
+        # `F.affine_grid`'s base grid (normalised x, y, 1 at the cell centres) as a constant, so
+        # that the graph samples with one MatMul (the exporter's affine_grid is slow).
         identity = torch.eye(2, 3)[None]
-        base = F.affine_grid(identity, [1, 1, g.H, g.W], align_corners=ALIGN_CORNERS)  # (1, H, W, 2)
-        ones = torch.ones(1, g.H, g.W, 1)
-        self.register_buffer("base_grid", torch.cat([base, ones], -1).reshape(1, g.H * g.W, 3), persistent=False)
+        base = F.affine_grid(identity, [1, 1, g.H, g.W], align_corners=ALIGN_CORNERS)  # (1,H,W,2)
+        base = torch.cat([base, torch.ones(1, g.H, g.W, 1)], -1).reshape(1, g.H * g.W, 3)
+        self.register_buffer("base_grid", base, persistent=False)
 
-    def forward(self, point_features: torch.Tensor, point_voxel: torch.Tensor, voxel_slot: torch.Tensor,
-                column_cell: torch.Tensor, hidden_prev: torch.Tensor, curr_from_prev: torch.Tensor):
+    def forward(self, point_features: torch.Tensor, point_voxel: torch.Tensor,
+                voxel_slot: torch.Tensor, column_cell: torch.Tensor, hidden_prev: torch.Tensor,
+                curr_from_prev: torch.Tensor):
         net, grid = self.net, self.grid
         enc = net.encoder
         Z, H, W = grid.Z, grid.H, grid.W
@@ -98,9 +100,9 @@ class StreamingStep(nn.Module):
         cols = enc.squash(stacked)  # (Ncol, C')
         dense = cols.new_zeros((H * W, cols.shape[1])).index_put((column_cell,), cols)  # (H*W, C')
         x = enc.convs(dense.reshape(1, H, W, -1).permute(0, 3, 1, 2))  # (1, C', H, W)
-        # The warp's theta in float32: ONNX Runtime has no float64 Atan, and a BEV warp needs no more.
+        # The warp's theta in float32: ONNX Runtime has no float64 Atan; a BEV warp needs no more.
         theta = warp_theta(grid, curr_from_prev.to(torch.float32))  # (1, 2, 3)
-        sample_at = (self.base_grid @ theta.transpose(1, 2)).reshape(1, H, W, 2)  # affine_grid's product
+        sample_at = (self.base_grid @ theta.transpose(1, 2)).reshape(1, H, W, 2)  # = affine_grid
         warped = F.grid_sample(hidden_prev, sample_at, mode="bilinear", padding_mode="zeros",
                                align_corners=ALIGN_CORNERS)  # (1, C_h, H, W)
         cell = net.cell
@@ -118,7 +120,8 @@ def _scatter_max(x: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.T
 
 
 def _index_amax_onnx(self, dim: int, index, source, reduce: str, include_self: bool = True):
-    """aten.index_reduce(self, 0, index, source, "amax") -> ScatterND(self, index[:, None], source, "max")."""
+    """aten.index_reduce(self, 0, index, source, "amax")
+    -> ScatterND(self, index[:, None], source, reduction="max")."""
     from onnxscript import opset18 as op
 
     return op.ScatterND(self, op.Unsqueeze(index, [1]), source, reduction="max")
@@ -141,13 +144,14 @@ def _example(step: StreamingStep) -> tuple[torch.Tensor, ...]:
 def _export(step: StreamingStep, example: tuple, dynamic: tuple):
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
-        return torch.onnx.export(step, example, dynamo=True, opset_version=OPSET, input_names=list(INPUT_NAMES),
-                                 output_names=list(OUTPUT_NAMES), dynamic_shapes=dynamic, verbose=False,
-                                 optimize=True,
-                                 custom_translation_table={torch.ops.aten.index_reduce.default: _index_amax_onnx})
+        return torch.onnx.export(
+            step, example, dynamo=True, opset_version=OPSET, input_names=list(INPUT_NAMES),
+            output_names=list(OUTPUT_NAMES), dynamic_shapes=dynamic, verbose=False, optimize=True,
+            custom_translation_table={torch.ops.aten.index_reduce.default: _index_amax_onnx})
 
 
-def onnx_bytes(model: AMDNet, *, grid: GridConfig | None = None, metadata: dict[str, str] | None = None) -> bytes:
+def onnx_bytes(model: AMDNet, *, grid: GridConfig | None = None,
+               metadata: dict[str, str] | None = None) -> bytes:
     """The serialised ONNX model of `StreamingStep(model, grid)` (opset `OPSET`).
 
     Its metadata holds the model config (`model_config`, JSON), the graph's I/O convention
@@ -157,10 +161,11 @@ def onnx_bytes(model: AMDNet, *, grid: GridConfig | None = None, metadata: dict[
         import onnx  # noqa: F401  (the exporter needs both)
         import onnxscript  # noqa: F401
     except ImportError as e:
-        raise ConfigError(f"ONNX export needs the onnx extra: pip install 'motion-workbench[onnx]' ({e})") from e
+        raise ConfigError(f"ONNX export needs the onnx extra: "
+                          f"pip install 'motion-workbench[onnx]' ({e})") from e
     step = StreamingStep(model, grid).eval()
     example = _example(step)
-    N, M, ncol = (torch.export.Dim(name, min=1) for name in ("num_points", "num_voxels", "num_columns"))
+    N, M, ncol = (torch.export.Dim(n, min=1) for n in ("num_points", "num_voxels", "num_columns"))
     dynamic = ({0: N}, {0: N}, {0: M}, {0: ncol}, None, None)
     # The exporter logs a line for every torchvision op it cannot register; none is used here.
     registry_log = logging.getLogger("torch.onnx._internal.exporter._registration")
@@ -172,7 +177,8 @@ def onnx_bytes(model: AMDNet, *, grid: GridConfig | None = None, metadata: dict[
         registry_log.setLevel(level)
     meta = {"model_config": json.dumps(model.config.to_dict(), sort_keys=True),
             "grid": json.dumps(step.grid.__dict__, sort_keys=True),
-            "io": "see docs/export.md: inputs " + ", ".join(INPUT_NAMES) + "; outputs " + ", ".join(OUTPUT_NAMES),
+            "io": f"see docs/export.md: inputs {', '.join(INPUT_NAMES)}; "
+                  f"outputs {', '.join(OUTPUT_NAMES)}",
             **(metadata or {})}
     program.model.metadata_props.update(meta)
     buf = io.BytesIO()

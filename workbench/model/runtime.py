@@ -111,7 +111,8 @@ class OnnxStep:
                 options.intra_op_num_threads = threads
                 options.inter_op_num_threads = 1
                 options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-                session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+                session = ort.InferenceSession(str(self.path), options,
+                                               providers=["CPUExecutionProvider"])
                 _SESSIONS[(self._key, threads)] = session
         self.threads = threads
         return session
@@ -123,12 +124,15 @@ class OnnxStep:
         if hidden_prev is None:  # a fresh state: zeros, warped by anything
             hidden_prev = torch.zeros(1, self.hidden_channels, g.H, g.W)
             curr_from_prev = None
-        matrix = np.eye(4)[None] if curr_from_prev is None else curr_from_prev.detach().cpu().double().numpy()
+        matrix = (np.eye(4)[None] if curr_from_prev is None
+                  else curr_from_prev.detach().cpu().double().numpy())  # (1, 4, 4)
         feeds = [t.cpu().numpy() for t in step_inputs(voxels, g)]
         feeds += [np.ascontiguousarray(hidden_prev.detach().cpu().float().numpy()), matrix]
         return dict(zip(INPUT_NAMES, feeds))
 
     def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
              curr_from_prev: torch.Tensor | None) -> tuple[torch.Tensor, AMDNetOutput]:
-        hidden, velocity, seg_logit = self.session.run(None, self.feeds(voxels, hidden_prev, curr_from_prev))
-        return torch.from_numpy(hidden), AMDNetOutput(torch.from_numpy(velocity), torch.from_numpy(seg_logit))
+        feeds = self.feeds(voxels, hidden_prev, curr_from_prev)
+        hidden, velocity, seg_logit = self.session.run(None, feeds)
+        out = AMDNetOutput(torch.from_numpy(velocity), torch.from_numpy(seg_logit))
+        return torch.from_numpy(hidden), out

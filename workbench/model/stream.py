@@ -65,21 +65,21 @@ class MotionStream:
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
-                 max_gap_ns: int = 300_000_000, optimize: bool = True, runtime: Runtime | str = Runtime.TORCH,
-                 onnx_graph: str | Path | None = None):
+                 max_gap_ns: int = 300_000_000, optimize: bool = True,
+                 runtime: Runtime | str = Runtime.TORCH, onnx_graph: str | Path | None = None):
         # optimize: run a BN-folded, channels-last copy (`inference.optimize_for_inference`).
         self.model = (optimize_for_inference(model) if optimize else model.eval()).to(device)
         self.config = model.config
         self.device = torch.device(device)
         self.grid = grid if grid is not None else self.config.grid
         self.config.check_grid(self.grid)
-        # runtime: ONNXRUNTIME runs the step after voxelisation as the exported graph (`runtime.py`).
+        # ONNXRUNTIME: the step after voxelisation runs as the exported graph (`runtime.py`).
         self.runtime = Runtime(runtime)
         self._onnx = None
         if self.runtime is Runtime.ONNXRUNTIME:
             if self.config.variant is not Variant.RNN or self.device.type != "cpu":
-                raise ConfigError(f"--runtime onnxruntime runs the {Variant.RNN.value} variant on the CPU, got "
-                                  f"{self.config.variant.value} on {self.device}")
+                raise ConfigError(f"--runtime onnxruntime runs the {Variant.RNN.value} variant on "
+                                  f"the CPU, got {self.config.variant.value} on {self.device}")
             self._onnx = OnnxStep(model, self.grid, graph=onnx_graph)
         if max_gap_ns <= 0:
             raise InputError(f"max_gap_ns must be > 0, got {max_gap_ns}")

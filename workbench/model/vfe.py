@@ -113,7 +113,8 @@ class VoxelFeatureEncoder(nn.Module):
         point, voxel = features, None  # the layer input is [point, voxel[point_voxel]]
         for layer in self.layers:
             weight, bias = _affine(layer.linear, layer.norm)
-            point = torch.relu(self._split_linear(point, voxel, point_voxel, weight, bias))  # (N, C/2)
+            pre = self._split_linear(point, voxel, point_voxel, weight, bias)
+            point = torch.relu(pre)  # (N, C/2)
             voxel = voxel_max(point)  # (M, C/2)
         weight, bias = _affine(self.last, self.last_norm)
         c = point.shape[1]
@@ -125,7 +126,7 @@ class VoxelFeatureEncoder(nn.Module):
     @staticmethod
     def _split_linear(point: torch.Tensor, voxel: torch.Tensor | None, point_voxel: torch.Tensor,
                       weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        """linear([point, voxel[point_voxel]]) with the voxel half computed per voxel -> (N, C_out)."""
+        """linear([point, voxel[point_voxel]]), the voxel half computed per voxel -> (N, C_out)."""
         if voxel is None:
             return _narrow_linear(point, weight, bias)
         c = point.shape[1]
@@ -194,7 +195,8 @@ class BevEncoder(nn.Module):
     def forward(self, voxels: Voxels, batch_size: int, grid: GridConfig) -> torch.Tensor:
         assert grid.Z == self.num_layers_z, (grid.Z, self.num_layers_z)
         counts = None if self.training else voxels.counts  # eval: segment maxima, no scatter
-        vf = self.vfe(voxels.sorted_features, voxels.sorted_voxel, voxels.num_voxels, counts)  # (M, C)
+        vf = self.vfe(voxels.sorted_features, voxels.sorted_voxel, voxels.num_voxels,
+                      counts)  # (M, C)
         cols = self.squash(self.stack_columns(vf, voxels))  # (Ncol, C')
         x = self.scatter_dense(cols, voxels, batch_size, grid)  # (B, C', H, W)
         return self.convs(x)

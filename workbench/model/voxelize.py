@@ -50,7 +50,8 @@ class Voxels(NamedTuple):
         return torch.empty_like(self.sorted_voxel).index_copy_(0, self.order, self.sorted_voxel)
 
 
-def voxelize(points: torch.Tensor, batch_index: torch.Tensor, grid: GridConfig, batch_size: int) -> Voxels:
+def voxelize(points: torch.Tensor, batch_index: torch.Tensor, grid: GridConfig,
+             batch_size: int) -> Voxels:
     """Assign points to voxels and build the VoxelNet point features.
 
     Convention: `points` (N, C) float, columns x, y, z (metres, sensor frame) then C-3 extra
@@ -83,7 +84,8 @@ def voxelize(points: torch.Tensor, batch_index: torch.Tensor, grid: GridConfig, 
     vb = col_key // (W * H)
     coords = torch.stack([vb, k, i, j], dim=1).long()  # (M, 4)
     col_unique, column = torch.unique_consecutive(col_key, return_inverse=True)
-    columns = torch.stack([col_unique // (W * H), (col_unique // W) % H, col_unique % W], dim=1).long()
+    columns = torch.stack([col_unique // (W * H), (col_unique // W) % H, col_unique % W], dim=1)
+    columns = columns.long()
     centres = voxel_centers(grid, coords[:, 1:]).to(pts.dtype)  # (M, 3) metric x, y, z
     features = pts.new_empty((pts.shape[0], 3 + C))  # (N', 6 + E), filled in place
     features[:, :3] = pts[:, :3]
