@@ -53,7 +53,16 @@ def _calibration_feeds(step: OnnxStep, model, log: Path, count: int) -> list[dic
     return feeds
 
 
-def _quantize(fp32: Path, out: Path, feeds: list[dict]) -> Path:
+def _backbone_convs(fp32: Path) -> list[str]:
+    """The names of the graph's Conv nodes inside the ResNet18-FPN (the exporter's name scopes)."""
+    import onnx
+
+    graph = onnx.load(str(fp32), load_external_data=False).graph
+    return [n.name for n in graph.node if n.op_type == "Conv"
+            and any("net.backbone" in p.value for p in n.metadata_props)]
+
+
+def _quantize(fp32: Path, out: Path, feeds: list[dict], nodes: list[str] | None) -> Path:
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -68,8 +77,9 @@ def _quantize(fp32: Path, out: Path, feeds: list[dict]) -> Path:
     pre = out.with_name("pre_" + out.name)
     quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
     quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8, reduce_range=True, calibrate_method=CalibrationMethod.MinMax)
+                    op_types_to_quantize=["Conv"], nodes_to_quantize=nodes,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, reduce_range=True,
+                    calibrate_method=CalibrationMethod.MinMax)
     return out
 
 
@@ -105,6 +115,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=12)
     ap.add_argument("--keep", type=Path, default=None, help="folder for the graphs (default: a temp folder)")
+    ap.add_argument("--scope", choices=("all", "backbone"), default="all",
+                    help="quantize every conv, or the backbone's only (heads, cell, encoder in fp32)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work = Path(args.keep or tempfile.mkdtemp(prefix="int8-"))
@@ -116,8 +128,10 @@ def main() -> None:
     fp32 = OnnxStep(model, threads=args.threads)
     t = time.perf_counter()
     feeds = _calibration_feeds(fp32, model, calib_log, args.calib_sweeps)
-    int8_path = _quantize(fp32.path, work / "amdnet_int8.onnx", feeds)
-    print(f"calibrated on {len(feeds)} sweeps of {calib_log.name}, quantized in {time.perf_counter() - t:.0f} s")
+    nodes = _backbone_convs(fp32.path) if args.scope == "backbone" else None
+    int8_path = _quantize(fp32.path, work / f"amdnet_int8_{args.scope}.onnx", feeds, nodes)
+    print(f"calibrated on {len(feeds)} sweeps of {calib_log.name}, quantized ({args.scope}"
+          f"{'' if nodes is None else f': {len(nodes)} convs'}) in {time.perf_counter() - t:.0f} s")
     int8 = OnnxStep(model, threads=args.threads, graph=int8_path)
     speed = _timing({"fp32 graph": fp32, "int8 graph": int8}, model, args.reps)
     print("ms per step at 120k points (thread CPU time, median): "
@@ -144,8 +158,9 @@ def main() -> None:
     worst = max(abs(v / base[k] - 1) for k, v in rows["int8"].items())
     verdict = "within" if worst <= 0.05 else "NOT within"
     print(f"\nint8's largest relative change {worst * 100:.1f} %: {verdict} the 5 % rule")
-    (work / "int8_study.json").write_text(json.dumps({"speed_ms": speed, "validation": rows}, indent=2))
-    print(f"figures in {work / 'int8_study.json'}")
+    report = work / f"int8_study_{args.scope}.json"
+    report.write_text(json.dumps({"scope": args.scope, "speed_ms": speed, "validation": rows}, indent=2))
+    print(f"figures in {report}")
 
 
 if __name__ == "__main__":
