@@ -68,6 +68,8 @@ class RigidConfig:
     vote_bin_m: float = 0.1
     max_speed_mps: float = 40.0
     icp_max_correspondence_m: float = 0.5
+    icp_voxel_m: float = 0.1
+    score_points: int = 2000  # a larger cluster's motions are scored on a sample of this many points
     score_cap_m: float = 0.5
     accept_ratio: float = 0.8  # mean distance: score(T) <= accept_ratio * score(0)
     accept_gain: float = 0.15  # explained share: inliers(T) - inliers(0) >= accept_gain
@@ -78,6 +80,7 @@ class RigidConfig:
     proposal_ratio: float = 0.95
     proposal_gain: float = 0.05
     proposal_min_inliers: float = 0.3
+    proposal_still_fraction: float = 0.02  # a proposal this still (share of far points) is not fitted
     proposal_prob: float = 0.3  # the network's dynamic probability that makes a point a proposal
     max_yaw_deg: float = 15.0
     min_speed_mps: float = 0.5
@@ -195,7 +198,8 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         probe = cp if len(cp) <= 400 else cp[rng.choice(len(cp), 400, replace=False)]
         d0, _ = tree.query(probe, k=1, distance_upper_bound=c.score_cap_m)
         proposed = bool(proposed_ids[k])
-        if not proposed and float(np.mean(d0 > c.still_m)) < c.still_fraction:
+        far = float(np.mean(d0 > c.still_m))
+        if far < (c.proposal_still_fraction if proposed else c.still_fraction):
             continue
         fitted += 1
         hyps = [_vote(cp, pp, c, max_shift, rng)]
@@ -203,13 +207,16 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
             v_net = np.asarray(proposed_velocity, np.float64)[ci].mean(axis=0)
             hyps.append(np.array([v_net[0] * dt_s, v_net[1] * dt_s, 0.0]))
         pp_tree = cKDTree(pp)
-        score0, in0 = _score(cp, pp_tree, np.eye(4), c)
+        # Every hypothesis is scored on the same sample of the cluster's current points.
+        cs = cp if len(cp) <= c.score_points else cp[rng.choice(len(cp), c.score_points,
+                                                                 replace=False)]
+        score0, in0 = _score(cs, pp_tree, np.eye(4), c)
         best, best_score, best_in = None, np.inf, 0.0
         for t in hyps:
             if t is None or not np.all(np.isfinite(t)):
                 continue
             for T in (_planar(0.0, t), _icp(cp, pp, t, c)):
-                s, inl = _score(cp, pp_tree, T, c)
+                s, inl = _score(cs, pp_tree, T, c)
                 if s < best_score:
                     best, best_score, best_in = T, s, inl
         if best is None:
@@ -298,8 +305,8 @@ def _icp(cp: np.ndarray, pp: np.ndarray, t: np.ndarray, c: RigidConfig) -> np.nd
 
     init = np.eye(4)
     init[:3, 3] = t
-    target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64), 0.1)
-    source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64), 0.1)
+    target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64), c.icp_voxel_m)
+    source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64), c.icp_voxel_m)
     if min(target.size(), source.size()) < _ICP_MIN_POINTS:
         return init
     res = small_gicp.align(target, source, small_gicp.KdTree(target), init,
