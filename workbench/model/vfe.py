@@ -18,8 +18,8 @@ def _voxel_max(x: torch.Tensor, point_voxel: torch.Tensor, num_voxels: int,
                counts: torch.Tensor | None = None) -> torch.Tensor:
     """(N, C) per-point features -> (M, C) per-voxel max (every voxel has >= 1 point).
 
-    With `counts` (M,) the rows are sorted by voxel (`Voxels.order`), `counts[v]` of them per
-    voxel v, and the max is a segment reduction over contiguous rows (no scatter).
+    With `counts` (M,) the rows come voxel by voxel (`Voxels.sorted_features`), `counts[v]` of
+    them for voxel v, and the max is a segment reduction over contiguous rows (no scatter).
     """
     N, C = x.shape
     if counts is not None and N > 0:  # segment_reduce refuses empty input
