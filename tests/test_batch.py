@@ -575,3 +575,16 @@ def test_an_interrupted_plan_leaves_no_download_waiting(tmp_path, ckpt, s3_serve
         ledger.close()
     assert not [t.name for t in threading.enumerate() if t.name.startswith("batch-digest")]
     assert not (tmp_path / "state" / "spool").exists()
+
+
+def test_worker_warnings_are_one_line_naming_the_log(tmp_path, ckpt):
+    """A warning inside a batch worker reaches stderr as `warning: LOG: ...`, not a raw
+    UserWarning with a source path (the drives have no per-point time: untwist warns)."""
+    make_logs(tmp_path / "logs", 1, sweeps=2)
+    cmd = [sys.executable, "-c", "from workbench.cli import main; main()", "batch",
+           str(tmp_path / "logs"), "--out", str(tmp_path / "out"), "--workers", "1",
+           "--weights", ckpt, "--quiet"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "warning: drive0.mcap: " in res.stderr
+    assert "UserWarning" not in res.stderr and ".py:" not in res.stderr

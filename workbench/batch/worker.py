@@ -28,10 +28,12 @@ import multiprocessing.connection
 import os
 import signal
 import socket
+import sys
 import tempfile
 import threading
 import time
 import traceback
+import warnings
 from pathlib import Path, PurePosixPath
 
 from workbench.batch.jobs import ErrorKind, Job, JobOutcome, sidecar_name
@@ -131,8 +133,16 @@ def _inject_faults(job: Job) -> None:
 def run_job(job: Job) -> JobOutcome:
     host = socket.gethostname()
     t0 = time.perf_counter()
+    name = job.input_uri.rsplit("/", 1)[-1]
+
+    def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        # As the CLI shows warnings, with the log it is about: a worker's output is shared.
+        print(f"warning: {name}: {message}", file=sys.stderr, flush=True)
+
     try:
-        out = _run(job)
+        with warnings.catch_warnings():
+            warnings.showwarning = one_line
+            out = _run(job)
     except DeterministicError as e:
         return _error(job, ErrorKind.DETERMINISTIC, e, host, t0)
     except (TransientError, WorkbenchError, OSError) as e:
