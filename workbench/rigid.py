@@ -80,7 +80,9 @@ class RigidConfig:
     proposal_ratio: float = 0.95
     proposal_gain: float = 0.05
     proposal_min_inliers: float = 0.3
-    proposal_still_fraction: float = 0.02  # a proposal this still (share of far points) is not fitted
+    # A proposal with fewer than this share of its points farther than `still_m` from the last
+    # sweep, which the network's motion explains no better than zero motion, is not fitted.
+    proposal_still_fraction: float = 0.02
     proposal_prob: float = 0.3  # the network's dynamic probability that makes a point a proposal
     max_yaw_deg: float = 15.0
     min_speed_mps: float = 0.5
@@ -199,8 +201,17 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         d0, _ = tree.query(probe, k=1, distance_upper_bound=c.score_cap_m)
         proposed = bool(proposed_ids[k])
         far = float(np.mean(d0 > c.still_m))
-        if far < (c.proposal_still_fraction if proposed else c.still_fraction):
+        if not proposed and far < c.still_fraction:
             continue
+        if proposed and far < c.proposal_still_fraction and proposed_velocity is not None:
+            # Nearly still, and the network's own motion explains it no better than none: static
+            # without a fit. (A mover sliding along its side is nearly still too, but its ends
+            # fit the network's motion better.)
+            v_net = np.asarray(proposed_velocity, np.float64)[ci].mean(axis=0) * dt_s
+            back = probe - np.array([v_net[0], v_net[1], 0.0], np.float32)
+            d_net, _ = tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
+            if np.minimum(d_net, c.score_cap_m).mean() >= np.minimum(d0, c.score_cap_m).mean():
+                continue
         fitted += 1
         hyps = [_vote(cp, pp, c, max_shift, rng)]
         if proposed and proposed_velocity is not None:
