@@ -188,6 +188,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     prev_keep = prev_label > 0
     tree = cKDTree(prev[prev_keep])
     rng = np.random.default_rng(c.seed)
+    pv = None if proposed_velocity is None else np.asarray(proposed_velocity)  # once, not per cluster
     fitted = accepted = 0
     max_shift = c.max_speed_mps * dt_s
     for k in ids:
@@ -203,19 +204,19 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         far = float(np.mean(d0 > c.still_m))
         if not proposed and far < c.still_fraction:
             continue
-        if proposed and far < c.proposal_still_fraction and proposed_velocity is not None:
+        if proposed and far < c.proposal_still_fraction and pv is not None:
             # Nearly still, and the network's own motion explains it no better than none: static
             # without a fit. (A mover sliding along its side is nearly still too, but its ends
             # fit the network's motion better.)
-            v_net = np.asarray(proposed_velocity, np.float64)[ci].mean(axis=0) * dt_s
+            v_net = pv[ci].astype(np.float64).mean(axis=0) * dt_s
             back = probe - np.array([v_net[0], v_net[1], 0.0], np.float32)
             d_net, _ = tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
             if np.minimum(d_net, c.score_cap_m).mean() >= np.minimum(d0, c.score_cap_m).mean():
                 continue
         fitted += 1
         hyps = [_vote(cp, pp, c, max_shift, rng)]
-        if proposed and proposed_velocity is not None:
-            v_net = np.asarray(proposed_velocity, np.float64)[ci].mean(axis=0)
+        if proposed and pv is not None:
+            v_net = pv[ci].astype(np.float64).mean(axis=0)
             hyps.append(np.array([v_net[0] * dt_s, v_net[1] * dt_s, 0.0]))
         pp_tree = cKDTree(pp)
         # Every hypothesis is scored on the same sample of the cluster's current points.
