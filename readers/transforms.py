@@ -80,7 +80,18 @@ def invert(pose: np.ndarray) -> np.ndarray:
 
 
 def transform_points(a_from_b: np.ndarray, xyz_b: np.ndarray) -> np.ndarray:
-    """(N, 3) points in frame b -> frame a, in the dtype of `xyz_b`."""
+    """(N, 3) points in frame b -> frame a, in the dtype of `xyz_b`.
+
+    Written out column by column rather than as `xyz_b @ r.T + t`: the (N, 3) @ (3, 3) matmul
+    goes to the BLAS threads, which spin when the cores are busy (130k float32 points on 2
+    cores beside two busy processes: 23 ms against 1.5 ms; idle, 1.1 against 1.4 ms)."""
+    xyz_b = np.asarray(xyz_b)
     r = a_from_b[:3, :3].astype(xyz_b.dtype, copy=False)
     t = a_from_b[:3, 3].astype(xyz_b.dtype, copy=False)
-    return xyz_b @ r.T + t
+    out = np.empty(xyz_b.shape[:-1] + (3,), xyz_b.dtype)
+    for i in range(3):
+        np.multiply(xyz_b[..., 0], r[i, 0], out=out[..., i])
+        out[..., i] += xyz_b[..., 1] * r[i, 1]
+        out[..., i] += xyz_b[..., 2] * r[i, 2]
+        out[..., i] += t[i]
+    return out

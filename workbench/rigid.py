@@ -44,8 +44,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from readers.transforms import transform_points
 from workbench.errors import ConfigError
-from workbench.grid import GridConfig
+from workbench.grid import GridConfig, metric_to_cell
 
 __all__ = ["RigidConfig", "RigidResult", "height_above_ground", "rigid_motion"]
 
@@ -148,22 +149,22 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     if dt_s <= 0 or n == 0 or len(prev_xyz) == 0:
         return RigidResult(velocity, dynamic, 0, 0, 0)
     c = config
-    prev = _transform(np.ascontiguousarray(np.asarray(prev_xyz)[:, :3], np.float32), curr_from_prev)
+    prev = transform_points(curr_from_prev, np.asarray(prev_xyz)[:, :3].astype(np.float32))
 
     both = np.concatenate([curr_xyz, prev])
     height = height_above_ground(both[:, :2], both[:, 2], c.ground_cell_m)
     r2 = np.einsum("ij,ij->i", both[:, :2], both[:, :2])
-    col = np.floor((both[:, 0] - grid.x_min_m) / grid.cell_m).astype(np.int64)
-    row = np.floor((both[:, 1] - grid.y_min_m) / grid.cell_m).astype(np.int64)
+    ij = metric_to_cell(grid, both[:, :2])  # (N, 2) row, col; -1 outside the grid
     H, W = grid.shape
     keep = ((height >= c.ground_clearance_m) & (height <= c.max_height_m)
-            & (r2 >= c.min_range_m ** 2) & (col >= 0) & (col < W) & (row >= 0) & (row < H))
+            & (r2 >= c.min_range_m ** 2) & (ij[:, 0] >= 0))
+    row, col = ij[:, 0], ij[:, 1]
     occupied = np.zeros((H, W), bool)
     occupied[row[keep], col[keep]] = True
     if c.cluster_dilation_cells > 0:  # the two sweeps' footprints of a mover seen end-on touch
         occupied = _dilate(occupied, c.cluster_dilation_cells)
     labels, count = ndimage.label(occupied, structure=np.ones((3, 3), bool))
-    point_label = np.where(keep, labels[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)], 0)
+    point_label = np.where(keep, labels[row, col], 0)  # row, col -1 outside: masked by keep
     cur_label, prev_label = point_label[:n], point_label[n:]
     cur_h = height[:n]
 
@@ -240,7 +241,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
                 and yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift):
             continue
         # Where each current point was one sweep ago under the cluster's motion: flow / dt.
-        back = _transform(cp.astype(np.float64), np.linalg.inv(best))
+        back = transform_points(np.linalg.inv(best), cp.astype(np.float64))
         v = ((cp[:, :2] - back[:, :2]) / dt_s).astype(np.float32)
         if float(np.hypot(*v.mean(axis=0))) < c.min_speed_mps:
             continue
@@ -255,19 +256,6 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         velocity[ci[moves]] = v[moves]
         dynamic[ci[moves]] = True
     return RigidResult(velocity, dynamic, len(ids), fitted, accepted)
-
-
-def _transform(xyz: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """(N, 3) points moved by the 4x4 `m`, in the points' dtype. Written out per column: numpy's
-    (N, 3) @ (3, 3) matmul takes ~80 ms for 130k points here, this ~2 ms."""
-    r, t = m[:3, :3].astype(xyz.dtype), m[:3, 3].astype(xyz.dtype)
-    out = np.empty_like(xyz)
-    for i in range(3):
-        np.multiply(xyz[:, 0], r[i, 0], out=out[:, i])
-        out[:, i] += xyz[:, 1] * r[i, 1]
-        out[:, i] += xyz[:, 2] * r[i, 2]
-        out[:, i] += t[i]
-    return out
 
 
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
@@ -347,6 +335,6 @@ def _score(cp: np.ndarray, pp_tree: cKDTree, T: np.ndarray, c: RigidConfig) -> t
     """How well the motion T explains the cluster: the mean distance, capped at `score_cap_m`,
     from each current point to the nearest previous point moved by T (T maps previous points
     forward, so current points are moved back by T^-1), and the share within `inlier_m`."""
-    back = _transform(cp.astype(np.float64), np.linalg.inv(T))
+    back = transform_points(np.linalg.inv(T), cp.astype(np.float64))
     d, _ = pp_tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
     return float(np.minimum(d, c.score_cap_m).mean()), float(np.mean(d <= c.inlier_m))
