@@ -53,47 +53,32 @@ class PublishedStep(NamedTuple):
     point_dynamic: np.ndarray | None = None
 
 
-class _StaticResult(NamedTuple):
-    velocity: np.ndarray
-    dynamic_prob: np.ndarray
-    reset: bool
-    reset_reason: object
-    num_dropped: int
-    history: int
-
-
 class StaticStream:
     """The `MotionStream` interface without a network, for `rigid`: all-zero grids, with the
     stream's reset rules (a gap above `max_gap_ns`, time not increasing, no pose) and history."""
 
     def __init__(self, grid: GridConfig, max_gap_ns: int = 300_000_000) -> None:
-        from workbench.model.stream import ResetReason
-
-        self.grid, self.max_gap_ns, self._reasons = grid, int(max_gap_ns), ResetReason
+        self.grid, self.max_gap_ns = grid, int(max_gap_ns)
         self.reset()
 
     def reset(self) -> None:
         self._last_t: int | None = None
         self._steps = 0
 
-    def step(self, points, world_from_sensor, t_ns: int) -> _StaticResult:
-        R = self._reasons
+    def step(self, points, world_from_sensor, t_ns: int):
+        """A `workbench.model.stream.StepResult` of all-zero grids for the sweep at `t_ns`."""
+        from workbench.model.stream import StepResult, reset_reason
+
         t_ns = int(t_ns)
-        reason = None
-        if world_from_sensor is None:
-            reason = R.NO_POSE
-        elif self._last_t is not None and t_ns <= self._last_t:
-            reason = R.TIME_NOT_INCREASING
-        elif self._last_t is not None and t_ns - self._last_t > self.max_gap_ns:
-            reason = R.TIME_GAP
+        reason = reset_reason(world_from_sensor, t_ns, self._last_t, self.max_gap_ns)
         if reason is not None:
             self.reset()
         self._last_t = t_ns
         history = self._steps
         self._steps = 0 if world_from_sensor is None else self._steps + 1
         H, W = self.grid.shape
-        return _StaticResult(np.zeros((2, H, W), np.float32), np.zeros((H, W), np.float32),
-                             reason is not None, reason, 0, history)
+        return StepResult(np.zeros((2, H, W), np.float32), np.zeros((H, W), np.float32),
+                          reason is not None, reason, 0, history)
 
 
 class MotionCheck:

@@ -18,13 +18,29 @@ from workbench.model.egomotion import warp
 from workbench.model.inference import optimize_for_inference
 from workbench.model.runtime import OnnxStep, Runtime
 
-__all__ = ["MotionStream", "ResetReason", "StepResult"]
+__all__ = ["MotionStream", "ResetReason", "StepResult", "reset_reason"]
 
 
 class ResetReason(str, enum.Enum):
     TIME_GAP = "time_gap"  # more than max_gap_ns since the previous sweep
     TIME_NOT_INCREASING = "time_not_increasing"  # t_ns went backwards or repeated
     NO_POSE = "no_pose"  # odometry variants: this sweep has no pose
+
+
+def reset_reason(pose: np.ndarray | None, t_ns: int, last_t_ns: int | None,
+                 max_gap_ns: int) -> ResetReason | None:
+    """Why a stream starts afresh at a sweep at `t_ns` with `pose` after one at `last_t_ns`
+    (None: the first), or None: the reset rule of `MotionStream` (and of its network-free
+    twin, `workbench.methods.StaticStream`)."""
+    if pose is None:
+        return ResetReason.NO_POSE
+    if last_t_ns is None:
+        return None
+    if t_ns <= last_t_ns:
+        return ResetReason.TIME_NOT_INCREASING
+    if t_ns - last_t_ns > max_gap_ns:
+        return ResetReason.TIME_GAP
+    return None
 
 
 class StepResult(NamedTuple):
@@ -125,15 +141,7 @@ class MotionStream:
 
     # ---- internals ----------------------------------------------------------------------------
     def _reset_reason(self, pose: np.ndarray | None, t_ns: int) -> ResetReason | None:
-        if pose is None:
-            return ResetReason.NO_POSE
-        if self._last_t_ns is None:
-            return None
-        if t_ns <= self._last_t_ns:
-            return ResetReason.TIME_NOT_INCREASING
-        if t_ns - self._last_t_ns > self.max_gap_ns:
-            return ResetReason.TIME_GAP
-        return None
+        return reset_reason(pose, t_ns, self._last_t_ns, self.max_gap_ns)
 
     def _run(self, pts: torch.Tensor, pose: np.ndarray | None) -> AMDNetOutput:
         model, grid, variant = self.model, self.grid, self.config.variant
