@@ -315,19 +315,19 @@ def _open_with_poses(source: McapSource, config: AnnotateConfig, t0: int):
     kw = dict(lidar_topic=config.lidar_topic,
               start_ns=None if config.start_s is None else t0 + round(config.start_s * 1e9),
               end_ns=None if config.end_s is None else t0 + round(config.end_s * 1e9),
-              untwist=config.untwist, on_missing_pose=MissingPose.SKIP)
+              on_missing_pose=MissingPose.SKIP)
     if config.no_ego_motion:
-        return open_log(source, pose_source="none", **kw), replace(ego, mode=PoseMode.LOGGED)
+        return (open_log(source, pose_source="none", untwist=config.untwist, **kw),
+                replace(ego, mode=PoseMode.LOGGED))
+    # LiDAR-only odometry has no poses to untwist with (until the sweep is registered).
     if ego.mode is PoseMode.LIDAR:
-        return open_log(source, pose_source="none", untwist=False, **{
-            k: v for k, v in kw.items() if k != "untwist"}), ego
+        return open_log(source, pose_source="none", **kw), ego
     try:
-        return open_log(source, pose_source=config.pose_source, **kw), ego
+        return open_log(source, pose_source=config.pose_source, untwist=config.untwist, **kw), ego
     except SourceNotFoundError:
         if config.pose_source is not None or ego.mode is PoseMode.LOGGED:
             raise
-        log = open_log(source, pose_source="none", **{k: v for k, v in kw.items()
-                                                       if k != "untwist"})
+        log = open_log(source, pose_source="none", **kw)
         warnings.warn("the log has no pose source: its ego motion comes from LiDAR odometry "
                       "(registration of each sweep to the previous one)", stacklevel=3)
         return log, replace(ego, mode=PoseMode.LIDAR)
