@@ -118,16 +118,18 @@ class MotionCheck:
         curr_from_prev = np.linalg.inv(sweep.world_from_sensor) @ prev.world_from_sensor
         candidates = proposed = None
         if self.method is Method.HYBRID:
-            from workbench.grid import cell_values_at
+            from workbench.objects import point_cell_index
 
             # The network's proposals: its moving cells after the ground gate, at any history
-            # (the check confirms them), read at the points.
+            # (the check confirms them), read at the points' cells (0 outside the grid).
+            cells = point_cell_index(self.grid, sweep.xyz) if cells is None else cells
             gated = published_grids(step, sweep.xyz, self.grid,
                                     dataclasses.replace(objects, min_history=0), cells)
-            grids = np.concatenate([gated.velocity, gated.dynamic_prob[None]])  # (3, H, W)
-            at = cell_values_at(self.grid, grids, sweep.xyz[:, :2])
-            candidates = at[:, 2] >= self.config.proposal_prob
-            proposed = at[:, :2]
+            inside = cells >= 0
+            at = np.where(inside, cells, 0)
+            candidates = (gated.dynamic_prob.ravel().take(at) >= self.config.proposal_prob) & inside
+            flat = gated.velocity.reshape(2, -1)  # (2, H * W)
+            proposed = np.stack([flat[0].take(at), flat[1].take(at)], axis=1) * inside[:, None]
         res = rigid_motion(sweep.xyz, prev.xyz, curr_from_prev, dt_s, self.grid, self.config,
                            candidates=candidates, proposed_velocity=proposed)
         self.checked += res.clusters
