@@ -19,7 +19,6 @@ could not be registered), no sweep at all.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -33,6 +32,7 @@ from readers.groundtruth import (BOXES_SCHEMA, BOXES_SCHEMA_NAME, CLASSES, POSE_
                                  POSE_SCHEMA_NAME, PSEUDO_BOXES_TOPIC, PSEUDO_EGO_TOPIC,
                                  PSEUDO_METADATA_NAME, PSEUDO_POINTS_TOPIC, boxes_to_json,
                                  pseudo_point_dtype)
+from workbench.batch.sources import sha256_of
 from workbench.errors import CorruptLogError, PoseError, SourceNotFoundError
 from workbench.odometry import EgoMotionConfig, PoseMode
 from workbench.pseudo.labels import LabelConfig, SweepLabels, ignore_all, sweep_labels
@@ -89,14 +89,6 @@ def loose_rigid(config: RigidConfig) -> RigidConfig:
     """The same check with the acceptance margins opened: any fitted motion that beats zero
     motion at all, at the same speed floor. Its extra movers are the ambiguous clusters."""
     return dataclasses.replace(config, accept_ratio=1.0, accept_gain=0.0, min_inliers=0.0)
-
-
-def source_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
@@ -175,7 +167,7 @@ def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
             w.add_metadata(PSEUDO_METADATA_NAME, {
                 "source": str(log_path.resolve()), "source_name": log_path.name,
                 "source_size": str(st.st_size),
-                "source_sha256": input_sha256 or source_sha256(log_path),
+                "source_sha256": input_sha256 or sha256_of(str(log_path)),
                 "lidar_topic": log.lidar_topic, "pose_source": pose_source,
                 "method": Method.RIGID.value, "ego_motion": ego_config.mode.value,
                 "pose_health": json.dumps(summary.pose_health),
