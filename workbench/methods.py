@@ -43,7 +43,8 @@ class Method(str, enum.Enum):
 class PublishedStep(NamedTuple):
     """A step result as published: `velocity` (2, H, W) m/s, `dynamic_prob` (H, W) (both in the
     stream's layout), `reset`, `history` as the stream said; `point_velocity` (N, 2) float32 and
-    `point_dynamic` (N,) bool when decided per point (rigid, hybrid), else None (read the grid)."""
+    `point_dynamic` (N,) bool when decided per point (rigid, hybrid), else None (read the grid);
+    `point_loose` (N,) bool with them: `workbench.rigid.RigidResult.point_loose`."""
 
     velocity: np.ndarray
     dynamic_prob: np.ndarray
@@ -51,6 +52,7 @@ class PublishedStep(NamedTuple):
     history: int
     point_velocity: np.ndarray | None = None
     point_dynamic: np.ndarray | None = None
+    point_loose: np.ndarray | None = None
 
 
 class StaticStream:
@@ -111,7 +113,7 @@ class MotionCheck:
         n = len(sweep.xyz)
         none = PublishedStep(np.zeros((2, H, W), np.float32), np.zeros((H, W), np.float32),
                              step.reset, step.history, np.zeros((n, 2), np.float32),
-                             np.zeros(n, bool))
+                             np.zeros(n, bool), np.zeros(n, bool))
         if prev is None or step.history < 1:
             return none
         dt_s = (int(sweep.t_ns) - int(prev.t_ns)) * 1e-9
@@ -137,7 +139,7 @@ class MotionCheck:
         velocity, dynamic_prob = rasterise(self.grid, sweep.xyz, res.point_velocity,
                                            res.point_dynamic)
         return PublishedStep(velocity, dynamic_prob, step.reset, step.history,
-                             res.point_velocity, res.point_dynamic)
+                             res.point_velocity, res.point_dynamic, res.point_loose)
 
 
 def published_tracker(method: Method, tracker):

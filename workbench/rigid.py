@@ -103,13 +103,17 @@ class RigidConfig:
 class RigidResult(NamedTuple):
     """`point_velocity` (N, 2) float32 m/s of the current sweep's points, `point_dynamic` (N,)
     bool (an accepted motion of at least `min_speed_mps`); `clusters` checked, `fitted` (fits
-    run), `accepted` (clusters published moving)."""
+    run), `accepted` (clusters published moving); `point_loose` (N,) bool: the points that would
+    move with the acceptance margins of unproposed clusters opened to "beats zero motion at
+    all" (`accept_ratio` 1, `accept_gain` 0, `min_inliers` 0): the accepted ones and the
+    ambiguous ones (pseudo-labels ignore the latter)."""
 
     point_velocity: np.ndarray
     point_dynamic: np.ndarray
     clusters: int
     fitted: int
     accepted: int
+    point_loose: np.ndarray
 
 
 def height_above_ground(xy: np.ndarray, z: np.ndarray, cell_m: float = 1.0) -> np.ndarray:
@@ -146,8 +150,9 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     n = len(curr_xyz)
     velocity = np.zeros((n, 2), np.float32)
     dynamic = np.zeros(n, bool)
+    loose = np.zeros(n, bool)
     if dt_s <= 0 or n == 0 or len(prev_xyz) == 0:
-        return RigidResult(velocity, dynamic, 0, 0, 0)
+        return RigidResult(velocity, dynamic, 0, 0, 0, dynamic.copy())
     c = config
     prev = transform_points(curr_from_prev, np.asarray(prev_xyz)[:, :3].astype(np.float32))
 
@@ -182,7 +187,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         cand = np.bincount(cur_label, weights=np.asarray(candidates, bool), minlength=count + 1)
         proposed_ids[ids] = (cand[ids] >= 5) | (cand[ids] >= n_cur[ids] / 3)
     if len(ids) == 0:
-        return RigidResult(velocity, dynamic, 0, 0, 0)
+        return RigidResult(velocity, dynamic, 0, 0, 0, dynamic.copy())
 
     # One nearest-neighbour query of every candidate cluster's current points against the
     # previous sweep's non-ground points: the quick "already still" test.
@@ -237,8 +242,11 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         yaw = np.degrees(abs(np.arctan2(best[1, 0], best[0, 0])))
         ratio, gain, least = ((c.proposal_ratio, c.proposal_gain, c.proposal_min_inliers)
                               if proposed else (c.accept_ratio, c.accept_gain, c.min_inliers))
-        if not (best_score <= ratio * score0 and best_in - in0 >= gain and best_in >= least
-                and yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift):
+        shape_ok = yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift
+        strict_ok = (shape_ok and best_score <= ratio * score0 and best_in - in0 >= gain
+                     and best_in >= least)
+        if not (strict_ok or (shape_ok and not proposed and best_score <= score0
+                              and best_in >= in0)):
             continue
         # Where each current point was one sweep ago under the cluster's motion: flow / dt.
         back = transform_points(np.linalg.inv(best), cp.astype(np.float64))
@@ -252,10 +260,12 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
             d_zero, _ = pp_tree.query(cp, k=1, distance_upper_bound=c.inlier_m)
             d_moved, _ = pp_tree.query(back, k=1, distance_upper_bound=c.inlier_m)
             moves = ~(np.isfinite(d_zero) & ~np.isfinite(d_moved))
-        accepted += 1
-        velocity[ci[moves]] = v[moves]
-        dynamic[ci[moves]] = True
-    return RigidResult(velocity, dynamic, len(ids), fitted, accepted)
+        loose[ci[moves]] = True
+        if strict_ok:
+            accepted += 1
+            velocity[ci[moves]] = v[moves]
+            dynamic[ci[moves]] = True
+    return RigidResult(velocity, dynamic, len(ids), fitted, accepted, loose)
 
 
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:

@@ -2,10 +2,11 @@
 
 The teacher is the training-free `rigid` method with refined ego motion, built from the pieces
 annotate uses (`workbench.odometry.EgoMotion`, `workbench.methods.StaticStream` and
-`MotionCheck(Method.RIGID)`), run a second time with looser acceptance margins so that the
-clusters it fitted but did not accept can be told apart (`workbench.pseudo.labels`). The sidecar
-holds only the pseudo channels of `readers.groundtruth` (`/pseudo/points`, `/pseudo/boxes`,
-`/pseudo/ego`) and their metadata; the source log is named there, never copied.
+`MotionCheck(Method.RIGID)`); the clusters it fitted but did not accept, whose motion still
+beats zero motion, are told apart by its `point_loose` (`workbench.rigid.RigidResult`,
+`workbench.pseudo.labels`). The sidecar holds only the pseudo channels of `readers.groundtruth`
+(`/pseudo/points`, `/pseudo/boxes`, `/pseudo/ego`) and their metadata; the source log is named
+there, never copied.
 
 What is ignored whole: the first sweep of a segment (no previous sweep to compare with) and a
 sweep whose ego motion fell back to the initial guess (its static world may seem to move).
@@ -32,14 +33,14 @@ from readers.groundtruth import (BOXES_SCHEMA, BOXES_SCHEMA_NAME, CLASSES, POSE_
                                  POSE_SCHEMA_NAME, PSEUDO_BOXES_TOPIC, PSEUDO_EGO_TOPIC,
                                  PSEUDO_METADATA_NAME, PSEUDO_POINTS_TOPIC, boxes_to_json,
                                  pseudo_point_dtype)
+from readers.transforms import transform_points
 from workbench.batch.sources import sha256_of
 from workbench.errors import CorruptLogError, PoseError, SourceNotFoundError
 from workbench.odometry import EgoMotionConfig, PoseMode
 from workbench.pseudo.labels import LabelConfig, SweepLabels, ignore_all, sweep_labels
 from workbench.rigid import RigidConfig
 
-__all__ = ["PseudoLabelConfig", "PseudoSummary", "PoseRefineError", "loose_rigid",
-           "pseudo_label_log"]
+__all__ = ["PseudoLabelConfig", "PseudoSummary", "PoseRefineError", "pseudo_label_log"]
 
 _OTHER = CLASSES.index("other")
 
@@ -85,12 +86,6 @@ class PseudoSummary:
         return self.ignored_points / self.points if self.points else 0.0
 
 
-def loose_rigid(config: RigidConfig) -> RigidConfig:
-    """The same check with the acceptance margins opened: any fitted motion that beats zero
-    motion at all, at the same speed floor. Its extra movers are the ambiguous clusters."""
-    return dataclasses.replace(config, accept_ratio=1.0, accept_gain=0.0, min_inliers=0.0)
-
-
 def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
                      config: PseudoLabelConfig = PseudoLabelConfig(), *,
                      overwrite: bool = False, input_sha256: str | None = None) -> PseudoSummary:
@@ -115,7 +110,6 @@ def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
         egomotion = EgoMotion(ego_config, max_gap_ns=config.max_gap_ns)
         stream = StaticStream(grid, max_gap_ns=config.max_gap_ns)
         strict = MotionCheck(Method.RIGID, grid, config.rigid)
-        loose = MotionCheck(Method.RIGID, grid, loose_rigid(config.rigid))
         objects = ObjectConfig()
         summary = PseudoSummary(str(log_path), str(out_path))
         prev = None
@@ -129,16 +123,14 @@ def pseudo_label_log(log_path: str | os.PathLike, out_path: str | os.PathLike,
                 if step.reset:
                     prev = None
                 pub = strict(sw, step, objects)
-                amb = loose(sw, step, objects)
                 if prev is None or step.history < 1 or not registered:
                     labels = ignore_all(len(sw.xyz))
                     labelled = False
                 else:
                     curr_from_prev = np.linalg.inv(sw.world_from_sensor) @ prev.world_from_sensor
-                    prev_in_curr = prev.xyz @ curr_from_prev[:3, :3].T.astype(np.float32) \
-                        + curr_from_prev[:3, 3].astype(np.float32)
+                    prev_in_curr = transform_points(curr_from_prev, prev.xyz)
                     labels = sweep_labels(sw.xyz, pub.point_velocity, pub.point_dynamic,
-                                          amb.point_dynamic, prev_in_curr,
+                                          pub.point_loose, prev_in_curr,
                                           (int(sw.t_ns) - int(prev.t_ns)) * 1e-9, config.labels,
                                           first_id=next_id)
                     next_id += len(labels.boxes)

@@ -1,8 +1,8 @@
 """One sweep's pseudo-labels from the rigid method's decisions (pure functions, no I/O).
 
 Input: the current sweep's points, the rigid check's per-point velocity and moving flag (its
-accepted clusters), the moving flag of a looser check of the same sweep (every cluster whose
-fitted motion beats zero motion at all), and the previous sweep moved into the current frame.
+accepted clusters), its moving flag with the acceptance margins opened (every cluster whose
+fitted motion beats zero motion at all: `RigidResult.point_loose`), and the previous sweep moved into the current frame.
 Output (`SweepLabels`): per point a velocity, an object id, a confidence and an ignore flag, and
 one box per moving object.
 
