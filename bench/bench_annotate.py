@@ -13,10 +13,11 @@ shows which default is fastest end to end. Wall and process CPU time are both gi
 CPU that other processes used meanwhile (in cores; and the machine's niced CPU, this process's
 niced threads included): on a shared CPU that is what skews wall time.
 With the kernel's autogroup scheduling on (`/proc/sys/kernel/sched_autogroup_enabled`), a
-process's nice value only ranks it within its own session, so a nice-19 job started from another
-session still takes a full core beside the benchmark (the "niced" figure shows it).
-`--boost` runs this benchmark in a session of its own whose autogroup has nice -10 (root only),
-so that such a job yields to it, as a nice 19 is meant to.
+process's nice value only ranks it within its own process session (setsid), so a nice-19 job
+started from another terminal's process session still takes a full core beside the benchmark
+(the "niced" figure shows it). `--boost` runs this benchmark in a process session of its own
+whose autogroup has nice -10 (root only), so that such a job yields to it, as a nice 19 is
+meant to.
 (b) Peak RSS of `annotate_log` in a fresh subprocess on a short and a long log: it must not grow
 with the log's length (the issue asks for a 2 GB log in < 1.5 GB; extrapolated from the slope).
 
@@ -258,7 +259,7 @@ def _scheduling(boost: bool) -> None:
     if autogroup:
         group = Path("/proc/self/autogroup").read_text().strip()
         print(f"autogroup scheduling on; this benchmark runs in {group}"
-              + ("" if boost else " (niced jobs of other sessions still get their share: "
+              + ("" if boost else " (niced jobs of other process sessions still get their share: "
                                   "see --boost)"))
 
 
@@ -281,7 +282,7 @@ def main() -> None:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep (and reuse) the logs here")
     ap.add_argument("--boost", action="store_true",
-                    help="own session, autogroup nice -10 (see above; root only)")
+                    help="own process session, autogroup nice -10 (see above; root only)")
     args = ap.parse_args()
     _scheduling(args.boost)
     warnings.simplefilter("ignore")  # untwist and intensity notices, once per log

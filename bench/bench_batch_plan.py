@@ -3,10 +3,10 @@
     .venv/bin/python bench/bench_batch_plan.py [--logs 4 --sweeps 100] [--workers 2]
         [--baseline REV] [--rounds 2] [--cold] [--work DIR]
 
-A first run over logs it has never seen must hash every input for its job key. Up to session 9
-the driver hashed all of them before it started a worker; now (`PlanStream`) jobs are released
-as their digests come in, in source order, and the workers start on the first logs while the
-later ones are hashed. This runs the same batch (`--logs` simulated demo logs of `--sweeps`
+A first run over logs it has never seen must hash every input for its job key. Until cf0e53d
+(2026-12-17) the driver hashed all of them before it started a worker; now (`PlanStream`) jobs
+are released as their digests come in, in source order, and the workers start on the first
+logs while the later ones are hashed. This runs the same batch (`--logs` simulated demo logs of `--sweeps`
 VLP-32C sweeps, a fresh output folder and ledger each time, so every input is hashed) with this
 tree's code and with git revision `--baseline` (default fc8f5a1, the last commit before the
 change, checked out into a temporary worktree), alternating over `--rounds`, each in its own

@@ -1,8 +1,8 @@
 """Side by side against a checkout of an earlier commit: the model step at 120k points, its
 voxelise and VFE stages, and the whole `workbench annotate` process on the demo log, as ratios.
 
-    git worktree add /tmp/base COMMIT          # the code to compare against
-    .venv/bin/python bench/bench_speedup.py --baseline /tmp/base [--threads 2] [--reps 8]
+    git worktree add ../base COMMIT            # the code to compare against
+    .venv/bin/python bench/bench_speedup.py --baseline ../base [--threads 2] [--reps 8]
         [--rounds 3] [--annotate-rounds 3] [--skip-model] [--skip-annotate]
 
 Every figure comes from a fresh child interpreter run in one tree (its own `workbench` first

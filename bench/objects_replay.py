@@ -4,7 +4,7 @@ boxes, body test, tracker) with each setting and score it as `workbench eval` do
 
     .venv/bin/python bench/objects_replay.py runs/val/benchmark_00{3,4}.mcap \
         --weights workbench/weights/amdnet_rnn.safetensors \
-        --variant session7:object.velocity_scale_s=0.5,object.min_body_points=0 \
+        --variant before:object.velocity_scale_s=0.5,object.min_body_points=0 \
         --variant shipped: --variant hits2:tracker.min_hits=2
 
 A variant is NAME:FIELD=VALUE,... with `object.` (`ObjectConfig`) or `tracker.`
@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import pickle
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -110,11 +111,12 @@ def main() -> None:
     ap.add_argument("--variant", action="append", default=[], help="NAME:FIELD=VALUE,...")
     ap.add_argument("--max-sweeps", type=int, default=60)
     ap.add_argument("--warmup", type=int, default=4)
-    ap.add_argument("--cache", type=Path, default=Path("/tmp/objects_replay.pkl"))
+    ap.add_argument("--cache", type=Path,
+                    default=Path(tempfile.gettempdir()) / "objects_replay.pkl")
     args = ap.parse_args()
     variants = [parse_variant(v) for v in (args.variant or ["defaults:"])]
 
-    # "v2": steps carry `history` (session 9); caches of older steps are not read.
+    # "v2": steps carry `history` (since 7325289); caches of older steps are not read.
     key = hashlib.sha256(repr(("v2", sorted(map(str, args.logs)), str(args.weights),
                                Path(args.weights).stat().st_mtime_ns, args.max_sweeps,
                                args.warmup)).encode()).hexdigest()

@@ -2,7 +2,7 @@
 method, fine-tune the shipped network on the pseudo-labels, score teacher against student.
 
     .venv/bin/python bench/pseudo_label_recipe.py --out runs/recipe            # a GPU machine
-    .venv/bin/python bench/pseudo_label_recipe.py --out /tmp/recipe --smoke    # any CPU, ~1 min
+    .venv/bin/python bench/pseudo_label_recipe.py --out runs/recipe-smoke --smoke  # any CPU, ~1 min
 
 The domain is the simulator's `hard` preset on a VLP-32C (the shipped weights were trained on
 the `train` preset with an HDL-64E): `--train-logs` logs (seeds 100...) are pseudo-labelled

@@ -226,7 +226,7 @@ class _WritebackFile:
 
 
 class LogWriter:
-    """An MCAP writer with schema helpers for ROS 2 (cdr), protobuf and JSON channels.
+    """An MCAP writer with schema registration for ROS 2 (cdr), protobuf and JSON channels.
 
     Use as a context manager; the file appears at `path` only when the block exits cleanly.
     `flush_chunk()` ends the current chunk. With `separate_large_bytes` set, messages are

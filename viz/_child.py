@@ -1,6 +1,6 @@
 """The viewer's child process, which never outlives the workbench process that started it.
 
-`rerun` may itself start helpers (its web server), so the child leads a process group of its
+`rerun` may itself start child processes (its web server), so the child leads a process group of its
 own and is always stopped as a group: SIGTERM, then SIGKILL after `grace_s`. Three ways out are
 covered:
 - normal return or an exception: the `with` block stops the group;
@@ -105,7 +105,7 @@ class ViewerProcess:
             except subprocess.TimeoutExpired:
                 continue
         with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)  # helpers the leader left behind
+            os.killpg(proc.pid, signal.SIGKILL)  # children the leader left behind
 
     def _restore(self) -> None:
         for sig, handler in self._previous.items():

@@ -9,8 +9,8 @@ points and every one of them lies less than `clearance_m` above the local ground
 moves has a body. Cells without points keep the model's values, and a cell with one body point
 keeps them for all its points (a wheel's lowest returns move with the car). With 0.1 m (the
 default, `ObjectConfig.ground_gate_m`) the validation AP with the road went from 0.689 to 0.817
-and EPE-dyn from 0.287 to 0.290 (session-6 weights), and every figure without the road stayed
-as it was; 0.2 m also silenced pedestrians' feet (`docs/NOTES.md`, Annotate, session 9).
+and EPE-dyn from 0.287 to 0.290 (the `st800` weights of 2026-12-16), and every figure without
+the road stayed as it was; 0.2 m also silenced pedestrians' feet (`docs/NOTES.md`, Annotate).
 
 The local ground is a min-z height map on `ground_cell_m` blocks of grid cells (1 m: 5 x 5
 cells of 0.2 m): per block the lowest point of its 3 x 3 neighbourhood of blocks, so that a block

@@ -9,8 +9,8 @@ Layout read (one log folder, the dataset's own; needs `pyarrow`):
   "We have egomotion-compensated the lidar sensor data to the egovehicle reference timestamp").
   The offsets are therefore written as `offset_ns`, a name that readers do not take for a
   per-point time: untwisting them again would move every point a second time by the ego motion
-  since its offset (until session 9 they were written as `t`, and every reader untwisted AV2
-  twice: on the sample pair, which yaws 0.36 deg a sweep, up to 0.2 m at 35 m).
+  since its offset (until 5037c8a, 2026-12-17, they were written as `t`, and every reader
+  untwisted AV2 twice: on the sample pair, which yaws 0.36 deg a sweep, up to 0.2 m at 35 m).
 - `city_SE3_egovehicle.feather`: `timestamp_ns, qw, qx, qy, qz, tx_m, ty_m, tz_m`
   (city_from_egovehicle, ~200 Hz in the sample).
 - `annotations.feather`: tracked cuboids in the egovehicle frame per sweep timestamp.
