@@ -511,10 +511,12 @@ def eval_cmd(
                                            help="Old spelling of --preset benchmark --sim-logs N."),
     sim_duration: Optional[float] = typer.Option(None, "--sim-duration",
                                                  help="Seconds per simulated log (preset: 20)."),
-    weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet checkpoint; repeat "
-                                      "for variants (default: the shipped weights, if installed)."),
-    baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle,rigid", "--baselines",
-                                  help="Comma-separated baselines; '' for none."),
+    weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet or FlowNet3D "
+                                      "checkpoint; repeat for variants (default: the shipped AMDNet "
+                                      "weights, if installed)."),
+    baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle,rigid,flownet3d",
+                                  "--baselines", help="Comma-separated baselines (flownet3d: the "
+                                  "shipped FlowNet3D weights); '' for none."),
     period: float = typer.Option(0.1, "--period", help="Sweep period, s: flow = velocity x period."),
     warmup: int = typer.Option(1, "--warmup", help="Sweeps per log run but not scored."),
     max_sweeps: Optional[int] = typer.Option(None, "--max-sweeps", help="At most N sweeps per log."),

@@ -432,23 +432,39 @@ def build_methods(weights: dict[str, str | os.PathLike] | None = None,
                   baselines: Sequence[str] = ("zero", "icp-global", "icp-pointwise", "oracle",
                                               "rigid"),
                   *, device: str = "cpu", oracle_grid=None, hybrid: bool = True) -> list[Method]:
-    """Checkpoints (name -> path, in order) then the named baselines, as `evaluate`'s methods.
-    `hybrid`: also the first checkpoint with the rigid check (annotate's default method), named
-    "NAME + rigid check". The baseline "rigid" is the rigid-motion method alone.
+    """Checkpoints (name -> path, in order; AMDNet or FlowNet3D, told apart by the file) then the
+    named baselines, as `evaluate`'s methods. `hybrid`: also the first AMDNet checkpoint with the
+    rigid check (annotate's default method), named "NAME + rigid check". The baseline "rigid" is
+    the rigid-motion method alone, "flownet3d" the shipped FlowNet3D weights (`workbench.flownet3d`).
 
-    The oracle uses `oracle_grid`, else the first checkpoint's grid, else the default grid."""
+    The oracle uses `oracle_grid`, else the first AMDNet checkpoint's grid, else the default grid."""
     from workbench.eval.baselines import make_baseline
+    from workbench.flownet3d import FlowNet3DMethod, default_flownet3d_path, is_flownet3d_checkpoint
     from workbench.grid import GridConfig
 
-    methods: list[Method] = [ModelMethod.from_checkpoint(name, path, device)
-                             for name, path in (weights or {}).items()]
+    methods: list[Method] = []
+    amdnet = {}
+    for name, path in (weights or {}).items():
+        if is_flownet3d_checkpoint(path):
+            methods.append(FlowNet3DMethod.from_checkpoint(name, path, device))
+        else:
+            methods.append(ModelMethod.from_checkpoint(name, path, device))
+            amdnet[name] = path
     if oracle_grid is None:
-        oracle_grid = methods[0].grid if methods else GridConfig()
-    if hybrid and weights:  # annotate's default: the first checkpoint with the rigid check
-        name, path = next(iter(weights.items()))
+        grids = [m.grid for m in methods if isinstance(m, ModelMethod)]
+        oracle_grid = grids[0] if grids else GridConfig()
+    if hybrid and amdnet:  # annotate's default: the first checkpoint with the rigid check
+        name, path = next(iter(amdnet.items()))
         methods.append(ModelMethod.from_checkpoint(f"{name} + rigid check", path, device,
                                                    method="hybrid"))
     for b in baselines:
+        if b == "flownet3d":
+            path = default_flownet3d_path()
+            if not path.is_file():
+                raise SourceNotFoundError(f"FlowNet3D weights not found at {path}; train them with "
+                                          "bench/train_flownet3d.py or pass --weights FlowNet3D=PATH")
+            methods.append(FlowNet3DMethod.from_checkpoint("FlowNet3D", path, device))
+            continue
         # The rigid-motion method is a baseline of its own (ICP-Flow-style, no network).
         methods.append(ModelMethod("rigid", None) if b == "rigid"
                        else make_baseline(b, grid=oracle_grid))

@@ -52,6 +52,11 @@ def save_checkpoint(path: str | Path, model: AMDNet, *, metadata: dict[str, str]
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     for name, t in (extra_tensors or {}).items():
         tensors[_EXTRA_PREFIX + name] = t.detach().cpu().contiguous()
+    return _write(path, tensors, meta)
+
+
+def _write(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> Path:
+    """safetensors at `path` with a canonical header, through a temporary file renamed into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
@@ -92,15 +97,36 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> 
     The returned metadata holds the user metadata plus `model_config` (JSON) and `format`.
     """
     path = Path(path)
+    meta, tensors = _read_network(path, _CONFIG_KEY, "an AMDNet", "ModelConfig", CHECKPOINT_FORMAT)
+    weights = {k: v for k, v in tensors.items() if not k.startswith(_EXTRA_PREFIX)}
+    model = _rebuild(path, meta[_CONFIG_KEY], weights, ModelConfig.from_dict, AMDNet,
+                     lambda c: f"AMDNet({c.variant.value})")
+    return model.to(device).eval(), meta
+
+
+def _read_network(path: Path, config_key: str, network: str, config_type: str, fmt: str
+                  ) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
+    """`_read`, or CheckpointError naming the config the file holds and the one expected when
+    it has no `config_key` (another network's checkpoint names its config in `config_type`)."""
     meta, tensors = _read(path, "cpu")
-    if _CONFIG_KEY not in meta:
-        raise CheckpointError(f"{path} has no '{_CONFIG_KEY}' metadata: not an AMDNet checkpoint")
+    if config_key not in meta:
+        held = (f"a {meta['config_type']} (format {meta.get(_FORMAT_KEY)!r})" if "config_type" in meta
+                else f"an AMDNet ModelConfig (format {CHECKPOINT_FORMAT!r})" if _CONFIG_KEY in meta
+                else f"no '{config_key}' metadata")
+        raise CheckpointError(f"{path} holds {held}: not {network} checkpoint (a {config_type} "
+                              f"under '{config_key}', format {fmt!r})")
+    return meta, tensors
+
+
+def _rebuild(path: Path, config_json: str, weights: dict[str, torch.Tensor], parse, build,
+             describe) -> torch.nn.Module:
+    """`build(parse(config))` with `weights` loaded strictly: CheckpointError naming the keys
+    that are missing, unexpected or of another shape (`describe(config)` names the network)."""
     try:
-        config = ModelConfig.from_dict(json.loads(meta[_CONFIG_KEY]))
+        config = parse(json.loads(config_json))
     except (json.JSONDecodeError, ConfigError, TypeError) as e:
         raise CheckpointError(f"{path}: invalid model config: {e}") from e
-    model = AMDNet(config)
-    weights = {k: v for k, v in tensors.items() if not k.startswith(_EXTRA_PREFIX)}
+    model = build(config)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(weights))
     unexpected = sorted(set(weights) - set(expected))
@@ -109,9 +135,9 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> 
     if missing or unexpected or mismatched:
         parts = [f"{name} keys {keys}" for name, keys in
                  (("missing", missing), ("unexpected", unexpected), ("shape-mismatched", mismatched)) if keys]
-        raise CheckpointError(f"{path} does not match AMDNet({config.variant.value}): " + "; ".join(parts))
+        raise CheckpointError(f"{path} does not match {describe(config)}: " + "; ".join(parts))
     model.load_state_dict(weights, strict=True)
-    return model.to(device).eval(), meta
+    return model
 
 
 def load_extra_tensors(path: str | Path, *, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:

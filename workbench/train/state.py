@@ -38,13 +38,15 @@ class TrainState:
 
 
 def save_train_state(run_dir: Path, step: int, model, optimizer: torch.optim.Optimizer,
-                     scheduler, metadata: dict[str, str]) -> TrainState:
+                     scheduler, metadata: dict[str, str], *, save_model=None) -> TrainState:
+    """`save_model(path, model, metadata=...)` writes the model (AMDNet's `save_checkpoint`
+    unless given: another network passes its own)."""
     from workbench.model import save_checkpoint
 
     ckpt = run_dir / "checkpoints"
     model_path = ckpt / f"step_{step:08d}.safetensors"
     optim_path = ckpt / f"step_{step:08d}.optim.safetensors"
-    save_checkpoint(model_path, model, metadata={**metadata, "step": str(step)})
+    (save_model or save_checkpoint)(model_path, model, metadata={**metadata, "step": str(step)})
 
     sd = optimizer.state_dict()
     tensors = {}
