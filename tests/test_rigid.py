@@ -50,7 +50,8 @@ def test_a_moving_car_gets_its_velocity_and_the_static_world_stays_still():
     body = is_car & (curr[:, 2] > -1.8 + 0.3)  # below the ground clearance points stay unlabelled
     assert res.point_dynamic[body].mean() > 0.95
     assert not res.point_dynamic[~is_car].any()
-    np.testing.assert_allclose(res.point_velocity[body].mean(axis=0), [8.0, 0.0], atol=0.4)
+    moving = body & res.point_dynamic  # the velocity the car's published points carry
+    np.testing.assert_allclose(res.point_velocity[moving].mean(axis=0), [8.0, 0.0], atol=0.4)
 
 
 def test_the_ego_motion_is_taken_out_before_the_check():
@@ -139,3 +140,47 @@ def test_config_rejects_nonsense():
 
     with pytest.raises(ConfigError, match="accept_ratio"):
         RigidConfig(accept_ratio=1.5)
+
+
+def _walker(rng, x: float, y: float, n: int = 250) -> np.ndarray:
+    """(n, 3) points of a person-sized box (0.5 x 0.5 x 1.7 m) centred at (x, y)."""
+    return _box_shell(rng, n, (x, y), (0.5, 0.5, 1.7)).astype(np.float32)
+
+
+def _walker_scene(rng, shift: float, y: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(prev, curr, is_walker of curr): the static scene, a walker at (0, y) then at (shift, y)."""
+    prev, _ = scene(rng, 0.0, car=False)
+    curr, _ = scene(rng, 0.0, car=False)
+    prev = np.concatenate([prev, _walker(rng, 0.0, y)])
+    walker = _walker(rng, shift, y)
+    return prev, np.concatenate([curr, walker]), np.r_[np.zeros(len(curr), bool),
+                                                     np.ones(len(walker), bool)]
+
+
+def test_a_walker_along_a_long_wall_is_fitted_on_its_own():
+    """A walker 0.5 m from a 60 m wall, at 3 m/s along it: the clustering's dilation joins the
+    two into one cluster too long to fit; split again without the dilation, the walker moves."""
+    rng = np.random.default_rng(3)
+    prev, curr, walker = _walker_scene(rng, 0.3, -11.25)  # the wall's face is at y = -12
+    res = rigid_motion(curr, prev, np.eye(4), DT, GRID)
+    body = walker & (curr[:, 2] > -1.8 + 0.3)
+    assert res.point_dynamic[body].mean() > 0.8
+    assert not res.point_dynamic[~walker].any()
+    moving = body & res.point_dynamic
+    np.testing.assert_allclose(res.point_velocity[moving].mean(axis=0), [3.0, 0.0], atol=0.5)
+
+
+def test_a_slow_walker_is_fitted_and_a_low_slow_thing_is_not():
+    """A walker at 1.2 m/s moves 12 cm a sweep, less than `still_m`: all its points lie near the
+    last sweep's. Standing `slow_min_height_m` tall it is fitted anyway (and moves); a thing of
+    the same motion below that height (a bump of rough ground seen anew) is left static."""
+    rng = np.random.default_rng(4)
+    prev, curr, walker = _walker_scene(rng, 0.12, 3.0)
+    body = walker & (curr[:, 2] > -1.8 + 0.3)
+    res = rigid_motion(curr, prev, np.eye(4), DT, GRID)
+    assert res.point_dynamic[body].mean() > 0.8
+    assert not res.point_dynamic[~walker].any()
+    np.testing.assert_allclose(res.point_velocity[body & res.point_dynamic].mean(axis=0),
+                               [1.2, 0.0], atol=0.4)
+    low = rigid_motion(curr, prev, np.eye(4), DT, GRID, RigidConfig(slow_min_height_m=2.0))
+    assert not low.point_dynamic.any()

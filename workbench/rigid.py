@@ -14,19 +14,25 @@ ego motion (`workbench.odometry`), both in the current sensor frame:
    `max_height_m`, within the grid's extent and beyond `min_range_m`, are the movers' candidates.
 2. Clusters: 8-connected components of the BEV cells (the grid's `cell_m`) that hold such points
    of either sweep, after a dilation by `cluster_dilation_cells` (a car seen only from behind
-   is two thin lines, one per sweep, that are 0.4-0.5 m apart at 4-5 m/s of relative speed). A cluster smaller than `min_points` in either sweep, longer than
-   `max_extent_m`, or not touching the ground (its lowest point more than `max_bottom_m` up:
-   canopy, signs) stays static.
-3. A cluster whose current points already lie close to the previous sweep's (median nearest
-   distance below `still_m`) is static without a fit.
+   is two thin lines, one per sweep, that are 0.4-0.5 m apart at 4-5 m/s of relative speed). A
+   component longer than `max_extent_m` is split again without the dilation (a walker along a
+   facade, a car beside a parked row). A cluster smaller than `min_points` in either sweep,
+   still longer than `max_extent_m`, or not touching the ground (its lowest point more than
+   `max_bottom_m` up: canopy, signs) stays static.
+3. A cluster whose current points nearly all lie within `still_m` of its previous ones is slow
+   (under still_m / dt, 2.5 m/s). It is fitted only when it stands `slow_min_height_m` tall (a
+   walker; not a bump of rough ground seen anew), and only motions under still_m count; others
+   are static without a fit.
 4. The fit: translations voted by a 2-D histogram of point displacements (`vote_bin_m` bins,
    up to `max_speed_mps` x dt), the peak refined by point-to-point ICP (`small_gicp`); in
    `hybrid` the network's mean velocity is a second hypothesis. The score of a motion is the
    mean nearest distance of the cluster's current points to its moved previous points, capped at
    `score_cap_m`.
 5. Accepted only when the motion clearly beats zero motion: score(T) <= `accept_ratio` x
-   score(0) and score(0) - score(T) >= `accept_margin_m`, a yaw below `max_yaw_deg` a sweep, and
-   a speed of at least `min_speed_mps`.
+   score(0), the share of current points within `inlier_m` of a moved previous point at least
+   `min_inliers` and `accept_gain` above zero motion's (`proposal_*` for a proposal, `slow_gain`
+   for a slow cluster: a 10 cm step leaves most points within `inlier_m` either way), a yaw below
+   `max_yaw_deg` a sweep, and a speed of at least `min_speed_mps`.
 
 Outputs are per point (the cluster's rigid flow over dt, as a velocity), so a static wall beside
 a mover stays static although it shares the mover's grid cells.
@@ -70,6 +76,7 @@ class RigidConfig:
     max_speed_mps: float = 40.0
     icp_max_correspondence_m: float = 0.5
     icp_voxel_m: float = 0.1
+    icp_iterations: int = 20
     score_points: int = 2000  # a larger cluster's motions are scored on a sample of this many points
     score_cap_m: float = 0.5
     accept_ratio: float = 0.8  # mean distance: score(T) <= accept_ratio * score(0)
@@ -81,10 +88,17 @@ class RigidConfig:
     proposal_ratio: float = 0.95
     proposal_gain: float = 0.05
     proposal_min_inliers: float = 0.3
-    # A proposal with fewer than this share of its points farther than `still_m` from the last
-    # sweep, which the network's motion explains no better than zero motion, is not fitted.
-    proposal_still_fraction: float = 0.02
     proposal_prob: float = 0.3  # the network's dynamic probability that makes a point a proposal
+    # A slow cluster (fewer than `still_fraction`, or `proposal_still_fraction` of a proposal, of
+    # its points farther than `still_m` from the last sweep: under still_m / dt, 2.5 m/s) is
+    # fitted only when it stands `slow_min_height_m` tall (a walker; not a bump of rough ground
+    # seen anew), and, with `slow_unproposed` False, in hybrid only when the network proposed it
+    # (cheaper, fewer slow walkers found); it is accepted by `accept_ratio`, `slow_gain` and
+    # `min_inliers` with a motion under still_m.
+    proposal_still_fraction: float = 0.02
+    slow_min_height_m: float = 1.0
+    slow_gain: float = 0.0
+    slow_unproposed: bool = True
     max_yaw_deg: float = 15.0
     min_speed_mps: float = 0.5
     seed: int = 0
@@ -166,9 +180,11 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     row, col = ij[:, 0], ij[:, 1]
     occupied = np.zeros((H, W), bool)
     occupied[row[keep], col[keep]] = True
+    grown = occupied
     if c.cluster_dilation_cells > 0:  # the two sweeps' footprints of a mover seen end-on touch
-        occupied = _dilate(occupied, c.cluster_dilation_cells)
-    labels, count = ndimage.label(occupied, structure=np.ones((3, 3), bool))
+        grown = _dilate(occupied, c.cluster_dilation_cells)
+    labels, count = ndimage.label(grown, structure=_EIGHT)
+    labels, count = _split_long(labels, count, occupied, c.max_extent_m / grid.cell_m)
     point_label = np.where(keep, labels[row, col], 0)  # row, col -1 outside: masked by keep
     cur_label, prev_label = point_label[:n], point_label[n:]
     cur_h = height[:n]
@@ -189,11 +205,6 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     if len(ids) == 0:
         return RigidResult(velocity, dynamic, 0, 0, 0, dynamic.copy())
 
-    # One nearest-neighbour query of every candidate cluster's current points against the
-    # previous sweep's non-ground points: the quick "already still" test.
-    prev_keep = prev_label > 0
-    tree = cKDTree(prev[prev_keep])
-    rng = np.random.default_rng(c.seed)
     pv = None if proposed_velocity is None else np.asarray(proposed_velocity)  # once, not per cluster
     fitted = accepted = 0
     max_shift = c.max_speed_mps * dt_s
@@ -204,43 +215,49 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         ext = cp[:, :2].max(axis=0) - cp[:, :2].min(axis=0)
         if float(np.hypot(*ext)) > c.max_extent_m or float(cur_h[ci].min()) > c.max_bottom_m:
             continue
+        # Each cluster's samples are its own: its fit does not depend on which others were fitted.
+        rng = np.random.default_rng((c.seed, int(k)))
+        # The quick "already still" test: the share of a sample of the current points farther
+        # than still_m from the cluster's previous ones.
+        pp_tree = cKDTree(pp)
         probe = cp if len(cp) <= 400 else cp[rng.choice(len(cp), 400, replace=False)]
-        d0, _ = tree.query(probe, k=1, distance_upper_bound=c.score_cap_m)
+        d0, _ = pp_tree.query(probe, k=1, distance_upper_bound=c.still_m)
         proposed = bool(proposed_ids[k])
-        far = float(np.mean(d0 > c.still_m))
-        if not proposed and far < c.still_fraction:
+        far = float(np.mean(~np.isfinite(d0)))
+        slow = far < (c.proposal_still_fraction if proposed else c.still_fraction)
+        if slow and (float(cur_h[ci].max()) < c.slow_min_height_m
+                     or (candidates is not None and not proposed and not c.slow_unproposed)):
             continue
-        if proposed and far < c.proposal_still_fraction and pv is not None:
-            # Nearly still, and the network's own motion explains it no better than none: static
-            # without a fit. (A mover sliding along its side is nearly still too, but its ends
-            # fit the network's motion better.)
-            v_net = pv[ci].astype(np.float64).mean(axis=0) * dt_s
-            back = probe - np.array([v_net[0], v_net[1], 0.0], np.float32)
-            d_net, _ = tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
-            if np.minimum(d_net, c.score_cap_m).mean() >= np.minimum(d0, c.score_cap_m).mean():
-                continue
         fitted += 1
-        hyps = [_vote(cp, pp, c, max_shift, rng)]
+        # A slow cluster's points are within still_m of the last sweep's: so is its motion.
+        reach = c.still_m if slow else max_shift
+        hyps = [_vote(cp, pp, c, reach, rng)]
         if proposed and pv is not None:
             v_net = pv[ci].astype(np.float64).mean(axis=0)
-            hyps.append(np.array([v_net[0] * dt_s, v_net[1] * dt_s, 0.0]))
-        pp_tree = cKDTree(pp)
+            t_net = np.array([v_net[0] * dt_s, v_net[1] * dt_s, 0.0])
+            # One near the vote starts ICP in the same basin: not a second hypothesis.
+            if hyps[0] is None or np.linalg.norm(t_net[:2] - hyps[0][:2]) > 2 * c.vote_bin_m:
+                hyps.append(t_net)
         # Every hypothesis is scored on the same sample of the cluster's current points.
         cs = cp if len(cp) <= c.score_points else cp[rng.choice(len(cp), c.score_points,
                                                                  replace=False)]
         score0, in0 = _score(cs, pp_tree, np.eye(4), c)
         best, best_score, best_in = None, np.inf, 0.0
+        icp = _Icp(cp, pp, c)
         for t in hyps:
             if t is None or not np.all(np.isfinite(t)):
                 continue
-            for T in (_planar(0.0, t), _icp(cp, pp, t, c)):
+            for T in (_planar(0.0, t), icp(t)):
+                if T is None or np.linalg.norm(T[:2, 3]) > reach:
+                    continue
                 s, inl = _score(cs, pp_tree, T, c)
                 if s < best_score:
                     best, best_score, best_in = T, s, inl
         if best is None:
             continue
         yaw = np.degrees(abs(np.arctan2(best[1, 0], best[0, 0])))
-        ratio, gain, least = ((c.proposal_ratio, c.proposal_gain, c.proposal_min_inliers)
+        ratio, gain, least = ((c.accept_ratio, c.slow_gain, c.min_inliers) if slow else
+                              (c.proposal_ratio, c.proposal_gain, c.proposal_min_inliers)
                               if proposed else (c.accept_ratio, c.accept_gain, c.min_inliers))
         shape_ok = yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift
         strict_ok = (shape_ok and best_score <= ratio * score0 and best_in - in0 >= gain
@@ -268,6 +285,25 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     return RigidResult(velocity, dynamic, len(ids), fitted, accepted, loose)
 
 
+_EIGHT = np.ones((3, 3), bool)
+
+
+def _split_long(labels: np.ndarray, count: int, occupied: np.ndarray,
+                max_cells: float) -> tuple[np.ndarray, int]:
+    """`labels` with each component whose bounding box is longer than `max_cells` (diagonal)
+    relabelled by the 8-connected components of its undilated `occupied` cells: a walker beside
+    a facade, or a car beside a parked row, that the dilation joined to them."""
+    for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is None or np.hypot(*[s.stop - s.start for s in box]) <= max_cells:
+            continue
+        mine = labels[box] == k
+        sub, n = ndimage.label(occupied[box] & mine, structure=_EIGHT)
+        view = labels[box]
+        view[mine] = np.where(sub[mine] > 0, sub[mine] + count, 0)
+        count += n
+    return labels, count
+
+
 def _dilate(mask: np.ndarray, k: int) -> np.ndarray:
     """(H, W) bool grown by `k` cells in every direction (a (2k+1)^2 square), by shifted ORs
     (~1 ms on 400 x 400; scipy's binary_dilation ~13 ms)."""
@@ -290,10 +326,13 @@ def _vote(cp: np.ndarray, pp: np.ndarray, c: RigidConfig, max_shift: float,
     displacement of the pairs in the peak's 3 x 3 bins (sub-bin precision). (3,) or None."""
     a = cp if len(cp) <= c.vote_points else cp[rng.choice(len(cp), c.vote_points, replace=False)]
     b = pp if len(pp) <= c.vote_points else pp[rng.choice(len(pp), c.vote_points, replace=False)]
-    d = (a[None, :, :2] - b[:, None, :2]).reshape(-1, 2)  # (Nb * Na, 2)
-    d = d[np.abs(d).max(axis=1) <= max_shift]
-    if len(d) == 0:
+    # Column by column (axis reductions of an (N, 2) array are strided and slow).
+    dx = (a[None, :, 0] - b[:, None, 0]).ravel()  # (Nb * Na,)
+    dy = (a[None, :, 1] - b[:, None, 1]).ravel()
+    near = (np.abs(dx) <= max_shift) & (np.abs(dy) <= max_shift)
+    if not near.any():
         return None
+    d = np.stack([dx[near], dy[near]], axis=1)
     nb = int(np.ceil(max_shift / c.vote_bin_m))
     ij = np.floor(d / c.vote_bin_m).astype(np.int64) + nb
     side = 2 * nb + 1
@@ -306,28 +345,41 @@ def _vote(cp: np.ndarray, pp: np.ndarray, c: RigidConfig, max_shift: float,
     return np.array([t[0], t[1], 0.0])
 
 
-def _icp(cp: np.ndarray, pp: np.ndarray, t: np.ndarray, c: RigidConfig) -> np.ndarray:
-    """Point-to-point ICP of the cluster's previous points onto its current ones from the
-    translation `t`; the result keeps only yaw and the planar shift (a mover turns about z and
-    keeps its height). Clusters of fewer than `_ICP_MIN_POINTS` voxels, and a result that
-    wanders more than `icp_max_correspondence_m` from `t`, keep `t`."""
-    import small_gicp
+class _Icp:
+    """Point-to-point ICP of a cluster's previous points onto its current ones (`small_gicp`),
+    from a translation: both clouds are voxelised, and the target's tree built, once a cluster
+    for all its hypotheses."""
 
-    init = np.eye(4)
-    init[:3, 3] = t
-    target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64), c.icp_voxel_m)
-    source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64), c.icp_voxel_m)
-    if min(target.size(), source.size()) < _ICP_MIN_POINTS:
-        return init
-    res = small_gicp.align(target, source, small_gicp.KdTree(target), init,
-                           registration_type="ICP",
-                           max_correspondence_distance=c.icp_max_correspondence_m,
-                           num_threads=1, max_iterations=20)
-    T = np.asarray(res.T_target_source)
-    if not np.all(np.isfinite(T)) or \
-            np.linalg.norm(T[:2, 3] - init[:2, 3]) > c.icp_max_correspondence_m:
-        return init
-    return _planar(float(np.arctan2(T[1, 0], T[0, 0])), T[:2, 3])
+    def __init__(self, cp: np.ndarray, pp: np.ndarray, c: RigidConfig) -> None:
+        import small_gicp
+
+        self._sg, self._c = small_gicp, c
+        self._target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64),
+                                                     c.icp_voxel_m)
+        self._source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64),
+                                                     c.icp_voxel_m)
+        self._ok = min(self._target.size(), self._source.size()) >= _ICP_MIN_POINTS
+        self._tree = small_gicp.KdTree(self._target) if self._ok else None
+
+    def __call__(self, t: np.ndarray) -> np.ndarray | None:
+        """The fit from the translation `t`, keeping only yaw and the planar shift (a mover turns
+        about z and keeps its height). None (keep `t`) for clusters of fewer than
+        `_ICP_MIN_POINTS` voxels and for a result that wanders more than
+        `icp_max_correspondence_m` from `t`."""
+        if not self._ok:
+            return None
+        c = self._c
+        init = np.eye(4)
+        init[:3, 3] = t
+        res = self._sg.align(self._target, self._source, self._tree, init,
+                             registration_type="ICP",
+                             max_correspondence_distance=c.icp_max_correspondence_m,
+                             num_threads=1, max_iterations=c.icp_iterations)
+        T = np.asarray(res.T_target_source)
+        if not np.all(np.isfinite(T)) or \
+                np.linalg.norm(T[:2, 3] - init[:2, 3]) > c.icp_max_correspondence_m:
+            return None
+        return _planar(float(np.arctan2(T[1, 0], T[0, 0])), T[:2, 3])
 
 
 def _planar(yaw: float, t_xy) -> np.ndarray:
