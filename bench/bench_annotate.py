@@ -106,7 +106,7 @@ class _Others:
     """CPU time other processes used while this one ran a timed block (from /proc/stat): all
     of it, niced or not (`cores`), and the machine's niced CPU time (`nice_cores`), which
     includes this process's own threads when annotate lowers its pipeline threads' priority
-    (torch on every core: `workbench._placement`)."""
+    (torch on every core: `workbench.annotate._placement`)."""
 
     def __enter__(self) -> "_Others":
         self._t, self._busy = time.perf_counter(), self._stat()

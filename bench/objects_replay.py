@@ -35,7 +35,7 @@ from workbench.eval.metrics import MetricsConfig  # noqa: E402
 from workbench.eval.objects import ObjectStats  # noqa: E402
 from workbench.eval.runner import EvalConfig, ModelMethod, _GtStream, _in_region, _truth_boxes  # noqa: E402
 from workbench.objects import ObjectConfig, point_cell_index, published_objects  # noqa: E402
-from workbench.tracking import Tracker, TrackerConfig  # noqa: E402
+from workbench.objects.tracking import Tracker, TrackerConfig  # noqa: E402
 
 class _Sweep(NamedTuple):
     """The part of a `readers.Sweep` the object step reads (a Sweep's record does not pickle)."""

@@ -122,7 +122,7 @@ def main() -> None:
     ap.add_argument("--teacher", action="append", default=[], metavar="FIELD=VALUE",
                     help="a RigidConfig field of the teacher (repeat)")
     args = ap.parse_args()
-    from workbench.rigid import RigidConfig
+    from workbench.methods.rigid import RigidConfig
 
     defaults = RigidConfig()
     fields = dict(item.split("=", 1) for item in args.teacher)

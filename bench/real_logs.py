@@ -40,7 +40,7 @@ from workbench.eval.runner import _points_gt  # noqa: E402
 from workbench.importers import import_av2, import_kitti  # noqa: E402
 from workbench.methods import Method  # noqa: E402
 from workbench.odometry import EgoMotionConfig, PoseMode  # noqa: E402
-from workbench.rigid import RigidConfig  # noqa: E402
+from workbench.methods.rigid import RigidConfig  # noqa: E402
 from viz.motion_mcap import read_motion_frames  # noqa: E402
 
 MOVING_MPS = 0.5

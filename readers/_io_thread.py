@@ -1,6 +1,6 @@
 """One background thread that runs jobs in submission order: the MCAP writer's `background`
 mode (chunk assembly, compression, CRC and the write, off the caller's thread) and annotate's
-write-behind stage (`workbench._write_behind.WriteBehind` is this class)."""
+write-behind stage (`workbench.annotate._write_behind.WriteBehind` is this class)."""
 
 from __future__ import annotations
 

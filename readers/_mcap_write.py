@@ -223,7 +223,7 @@ class ChunkedMcapWriter:
     def _run(self, fn, *args) -> None:
         """`fn(*args)` (a write to the stream) now, or with `background` in the I/O thread, in
         order. That thread starts from the first thread that ends a chunk and inherits its CPUs
-        and priority (annotate's writer thread: see `workbench._placement`)."""
+        and priority (annotate's writer thread: see `workbench.annotate._placement`)."""
         if not self._background:
             fn(*args)
             return

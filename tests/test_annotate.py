@@ -33,7 +33,7 @@ from workbench.errors import NotMcapError, OutputExistsError, SourceNotFoundErro
 from workbench.model import AMDNet, checkpoint_sha256, default_weights_path, save_checkpoint
 from workbench.methods import Method
 from workbench.odometry import EgoMotionConfig, PoseMode
-from workbench.outputs import Encoding
+from workbench.annotate.outputs import Encoding
 
 T0 = 1_700_000_000_000_000_000
 PERIOD_NS = 100_000_000
@@ -529,7 +529,7 @@ def test_failure_mid_way_leaves_no_file(tmp_path, monkeypatch):
 
 def test_write_error_in_the_writer_thread_surfaces_and_leaves_no_file(tmp_path, monkeypatch):
     """An encoder error (raised in the write-behind thread) reaches the caller; no file is left."""
-    from workbench.outputs import MotionChannelWriter
+    from workbench.annotate.outputs import MotionChannelWriter
 
     src = _drive_log(tmp_path / "in.mcap", n_sweeps=5)
     weights = _checkpoint(tmp_path)

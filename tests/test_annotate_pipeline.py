@@ -17,12 +17,12 @@ from mcap.reader import make_reader
 
 from readers.writer import Compression
 from tests.test_annotate import _checkpoint, _drive_log, _records
-from workbench._placement import ThreadPlacement
-from workbench._write_behind import WriteBehind, read_ahead
+from workbench.annotate._placement import ThreadPlacement
+from workbench.annotate._write_behind import WriteBehind, read_ahead
 from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
 from workbench.errors import ConfigError
 from workbench.methods import Method
-from workbench.outputs import _point_records, _with_data
+from workbench.annotate.outputs import _point_records, _with_data
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 

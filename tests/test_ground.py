@@ -1,6 +1,7 @@
 """What annotate publishes of a model step: the local ground and the ground gate
-(`workbench.ground`, `objects.published_grids`), a sweep without history published static, and
-both in annotate's per-sweep step (`_annotate_pass.AfterModel.frame`)."""
+(`workbench.objects.ground`, `objects.published_grids`), a sweep without history published static,
+and
+both in annotate's per-sweep step (`workbench.annotate._pass.AfterModel.frame`)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from workbench._annotate_pass import AfterModel
+from workbench.annotate._pass import AfterModel
 from workbench.errors import ConfigError
 from workbench.grid import GridConfig, metric_to_cell
-from workbench.ground import gate_grids, road_only_cells
+from workbench.objects.ground import gate_grids, road_only_cells
 from workbench.model.stream import StepResult
 from workbench.objects import ObjectConfig, point_cell_index, published_grids, published_objects
-from workbench.tracking import Tracker, TrackerConfig
+from workbench.objects.tracking import Tracker, TrackerConfig
 
 GRID = GridConfig.square(10.0)  # 100 x 100 cells of 0.2 m
 ROAD_Z = -1.8

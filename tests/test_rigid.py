@@ -1,4 +1,5 @@
-"""The rigid-motion check (`workbench.rigid`) and the methods around it (`workbench.methods`)."""
+"""The rigid-motion check (`workbench.methods.rigid`) and the methods around it
+(`workbench.methods`)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,8 @@ import numpy as np
 
 from workbench.grid import GridConfig
 from workbench.methods import Method, published_tracker, rasterise
-from workbench.rigid import RigidConfig, height_above_ground, rigid_motion
-from workbench.tracking import TrackerConfig
+from workbench.methods.rigid import RigidConfig, height_above_ground, rigid_motion
+from workbench.objects.tracking import TrackerConfig
 
 GRID = GridConfig()
 DT = 0.1

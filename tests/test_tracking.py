@@ -9,7 +9,7 @@ from readers.groundtruth import Box
 from readers.transforms import from_xyz_yaw, invert
 from workbench.errors import ConfigError, DecodeError
 from workbench.frame import MotionObject
-from workbench.tracking import Detection, Tracker, TrackerConfig, track_boxes
+from workbench.objects.tracking import Detection, Tracker, TrackerConfig, track_boxes
 
 DT_NS = 100_000_000  # 10 Hz
 SIZE = np.array([4.5, 1.9, 1.6])

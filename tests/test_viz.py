@@ -610,10 +610,11 @@ def test_recorder_logs_into_a_callers_stream(tmp_path):
 
 
 def test_decodes_what_the_annotate_encoder_writes(tmp_path):
-    """read_motion_frames inverts workbench.outputs.MotionChannelWriter (foxglove encoding)."""
+    """read_motion_frames inverts workbench.annotate.outputs.MotionChannelWriter (foxglove
+    encoding)."""
     from readers.writer import LogWriter
     from viz.motion_mcap import read_motion_frames
-    from workbench.outputs import MotionChannelWriter
+    from workbench.annotate.outputs import MotionChannelWriter
     pairs = [make_pair(i) for i in range(2)]
     with LogWriter(tmp_path / "a.motion.mcap") as w:
         enc = MotionChannelWriter(w)

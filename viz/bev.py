@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from workbench.grid import GridConfig, metric_to_cell
-from workbench.ground import road_only_cells
+from workbench.objects.ground import road_only_cells
 
 __all__ = ["bev_image", "bev_pixels", "bev_vectors", "box_corners_xy", "ground_texture",
            "occupied_cells"]
@@ -62,7 +62,7 @@ def box_corners_xy(center_xy: np.ndarray, length_width: np.ndarray, yaw_rad: np.
 
 def occupied_cells(grid: GridConfig, xyz: np.ndarray, *, clearance_m: float) -> np.ndarray:
     """(N, 3) sensor-frame points -> (H, W) bool, grid-ordered: the cells holding a point at
-    least `clearance_m` above the local ground (`workbench.ground`). Cells with road returns
+    least `clearance_m` above the local ground (`workbench.objects.ground`). Cells with road returns
     only are not occupied: the road would otherwise paint the whole sensor range."""
     H, W = grid.shape
     xyz = np.asarray(xyz, dtype=np.float32)

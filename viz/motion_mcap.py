@@ -1,6 +1,6 @@
 """Decode the `/motion/*` channels of an annotated log back into (Sweep, MotionFrame) pairs.
 
-The contract (DESIGN.md section 4; `workbench.outputs.MotionChannelWriter` writes it, and a
+The contract (DESIGN.md section 4; `workbench.annotate.outputs.MotionChannelWriter` writes it, and a
 test decodes that writer's output):
 - All messages of one sweep share one MCAP log time, and sweeps have increasing log times.
   Messages are grouped by log time; `t_ns` is the grids' `timestamp`.

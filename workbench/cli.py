@@ -174,8 +174,8 @@ def annotate_cmd(
     ```
     """
     from workbench.annotate import AnnotateConfig, annotate_log, default_torch_threads
-    from workbench.outputs import Encoding
-    from workbench.progress import annotate_progress, print_annotate_summary
+    from workbench.annotate.outputs import Encoding
+    from workbench.annotate.progress import annotate_progress, print_annotate_summary
 
     from readers.writer import Compression
 
@@ -629,7 +629,7 @@ def batch_cmd(
     from workbench.annotate import AnnotateConfig
     from workbench.batch import BatchConfig, EngineKind, run_batch
     from workbench.batch.display import batch_progress, print_report
-    from workbench.outputs import Encoding
+    from workbench.annotate.outputs import Encoding
 
     try:
         kind, enc = EngineKind(engine), Encoding(encoding)

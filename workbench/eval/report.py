@@ -102,7 +102,7 @@ def _objects_markdown(result: EvalResult) -> list[str]:
     if not scored:
         return []
     from workbench.objects import ObjectConfig
-    from workbench.tracking import TrackerConfig
+    from workbench.objects.tracking import TrackerConfig
 
     cfg = next(r.objects.config for r in result.methods.values() if r.objects)
     from workbench.methods import Method, published_tracker

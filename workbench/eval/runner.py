@@ -267,7 +267,7 @@ class ModelMethod:
 
     def _new_tracker(self):
         from workbench.methods import published_tracker
-        from workbench.tracking import Tracker
+        from workbench.objects.tracking import Tracker
 
         return Tracker(published_tracker(self.method, self._post.tracker))
 

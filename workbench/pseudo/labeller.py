@@ -3,7 +3,7 @@
 The teacher is the training-free `rigid` method with refined ego motion, built from the pieces
 annotate uses (`workbench.odometry.EgoMotion`, `workbench.methods.StaticStream` and
 `MotionCheck(Method.RIGID)`); the clusters it fitted but did not accept, whose motion still
-beats zero motion, are told apart by its `point_loose` (`workbench.rigid.RigidResult`,
+beats zero motion, are told apart by its `point_loose` (`workbench.methods.rigid.RigidResult`,
 `workbench.pseudo.labels`). The sidecar holds only the pseudo channels of `readers.groundtruth`
 (`/pseudo/points`, `/pseudo/boxes`, `/pseudo/ego`) and their metadata; the source log is named
 there, never copied.
@@ -38,7 +38,7 @@ from workbench.batch.sources import sha256_of
 from workbench.errors import CorruptLogError, PoseError, SourceNotFoundError
 from workbench.odometry import EgoMotionConfig, PoseMode
 from workbench.pseudo.labels import LabelConfig, SweepLabels, ignore_all, sweep_labels
-from workbench.rigid import RigidConfig
+from workbench.methods.rigid import RigidConfig
 
 __all__ = ["PseudoLabelConfig", "PseudoSummary", "PoseRefineError", "pseudo_label_log"]
 

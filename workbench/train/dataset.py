@@ -10,7 +10,8 @@ a per-point "GT mover" flag from `/gt/points`. The cache is a folder of raw arra
 and every option that changes its content.
 
 Label sources (`LabelSource`): `gt` reads `/gt/boxes` (true velocities); `detections` runs the
-Kalman tracker (`workbench.tracking.track_boxes`) over `/gt/detections`, the paper's pipeline and
+Kalman tracker (`workbench.objects.tracking.track_boxes`) over `/gt/detections`, the paper's
+pipeline and
 the way to train on one's own fleet logs with a boxes channel. Either way only `label_classes`
 are kept. `pseudo` reads a pseudo-label sidecar of `workbench pseudo-label` instead of a log
 (`workbench.train.pseudo_labels`): the points of the log it names, its boxes (every class) with
@@ -213,7 +214,7 @@ def cache_log(log: str | os.PathLike, cache_dir: str | os.PathLike, spec: CacheS
     poses = np.stack(poses).astype(np.float64)
 
     if spec.label_source is LabelSource.DETECTIONS:
-        from workbench.tracking import track_boxes
+        from workbench.objects.tracking import track_boxes
 
         frames = [(int(t), poses[s], boxes_by_t.get(int(t), [])) for s, t in enumerate(t_ns)]
         tracked = track_boxes(frames)

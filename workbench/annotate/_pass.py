@@ -1,7 +1,7 @@
 """The one pass of `workbench.annotate` over a log: copy every record, run each sweep through
 the model, and everything after the model (projection, objects, tracker, the motion channels).
 
-Three stages run at once (`workbench._write_behind`, bounded queues, so memory stays flat):
+Three stages run at once (`workbench.annotate._write_behind`, bounded queues, so memory stays flat):
 reading + decoding + untwisting ahead of the model (`read_ahead`), the model in the caller's
 thread, and behind it everything else, in log order (`WriteBehind`). Each queue entry is one
 sweep with the records before it: with one entry per record, a sweep's dozens of pose messages
@@ -17,15 +17,15 @@ import numpy as np
 from readers import Sweep
 from readers.mcap_io import McapSource
 from readers.writer import LogWriter
-from workbench._chunk_copy import ChunkCopier
-from workbench._write_behind import WriteBehind, read_ahead
+from workbench.annotate._chunk_copy import ChunkCopier
+from workbench.annotate._write_behind import WriteBehind, read_ahead
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
 from workbench.methods import Method, MotionCheck
 from workbench.objects import ObjectConfig, point_cell_index, published_objects
-from workbench.outputs import MotionChannelWriter
-from workbench.tracking import Tracker
+from workbench.annotate.outputs import MotionChannelWriter
+from workbench.objects.tracking import Tracker
 
 __all__ = ["AfterModel", "Copier", "annotate_records"]
 
@@ -34,7 +34,8 @@ class Copier:
     """Registers the input's schemas and channels in the output and copies records verbatim.
 
     The output keeps the input's schema and channel ids, so that input chunks can be copied
-    whole (`workbench._chunk_copy`); `compression`: the output's when given explicitly (input
+    whole (`workbench.annotate._chunk_copy`); `compression`: the output's when given explicitly
+    (input
     chunks compressed otherwise are not copied whole). A channel first met while reading
     (damaged inputs) keeps its id when that is still free."""
 
@@ -87,7 +88,8 @@ def annotate_records(log, behind: WriteBehind, copier: Copier, after: "AfterMode
     thread) and `after`; the copies and `after` run in `behind`'s thread, in log order, and
     with `pipelined` the reading in a `read_ahead` thread. A stretch without sweeps is cut
     into groups of `_GROUP_BYTES`. `on_start`: called first in the reader thread
-    (`workbench._placement`). `egomotion`: a `workbench.odometry.EgoMotion` that replaces each
+    (`workbench.annotate._placement`). `egomotion`: a `workbench.odometry.EgoMotion` that replaces
+    each
     sweep's pose by the scans' own (in the reader thread, in log order)."""
     groups = _groups(log.records(), adapter, egomotion)
     if pipelined:

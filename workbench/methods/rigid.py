@@ -10,7 +10,7 @@ The steps, for the current sweep C and the previous one P moved into C's frame w
 ego motion (`workbench.odometry`), both in the current sensor frame:
 1. Ground: the height of every point above a local ground estimate, the lowest return of each
    `ground_cell_m` block and its 3 x 3 neighbourhood (both sweeps together; the same rule as the
-   ground gate, `workbench.ground`). Points `ground_clearance_m` or more above it, up to
+   ground gate, `workbench.objects.ground`). Points `ground_clearance_m` or more above it, up to
    `max_height_m`, within the grid's extent and beyond `min_range_m`, are the movers' candidates.
 2. Clusters: 8-connected components of the BEV cells (the grid's `cell_m`) that hold such points
    of either sweep, after a dilation by `cluster_dilation_cells` (a car seen only from behind

@@ -3,15 +3,15 @@
 The log is read once (`Log.records()`): every input record is copied byte for byte (schemas,
 channels, messages with their log_time, publish_time, sequence and data, attachments,
 metadata), and each LiDAR sweep also goes through the streaming model, object extraction and
-the tracker, whose results are written as new channels (`workbench.outputs`).
+the tracker, whose results are written as new channels (`workbench.annotate.outputs`).
 
-The pass runs in three concurrent stages (`workbench._annotate_pass`): reading ahead of the
+The pass runs in three concurrent stages (`workbench.annotate._pass`): reading ahead of the
 model, the model, and everything after it behind it. With torch on one thread
 (`torch_threads=1`, the CLI's default on a 2-core machine: the one that holds up when other
 processes want a core, see `default_torch_threads`) the model has a core to itself and the rest of the pipeline runs on
 the other: when `torch_threads` leaves CPUs free, the threads are pinned that way for the
 call, and when it takes them all the pipeline threads yield to the model
-(`workbench._placement`).
+(`workbench.annotate._placement`).
 
 Reset rule (the model's hidden state and the tracker start afresh): a time gap above
 `max_gap_ns`, time going backwards or repeating, and a sweep without a pose (skipped sweeps
@@ -33,9 +33,9 @@ from readers.bags import open_source
 from readers.mcap_io import McapSource
 from readers.writer import Compression, LogWriter
 from workbench import __version__
-from workbench._annotate_pass import AfterModel, Copier, annotate_records
-from workbench._placement import ThreadPlacement
-from workbench._write_behind import WriteBehind
+from workbench.annotate._pass import AfterModel, Copier, annotate_records
+from workbench.annotate._placement import ThreadPlacement
+from workbench.annotate._write_behind import WriteBehind
 from workbench.errors import ConfigError, OutputExistsError, OutputWriteError
 from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
@@ -44,9 +44,9 @@ from workbench.methods import Method, MotionCheck, StaticStream, published_track
 from workbench.model.runtime import Runtime
 from workbench.objects import ObjectConfig
 from workbench.odometry import EgoMotion, EgoMotionConfig, PoseMode
-from workbench.rigid import RigidConfig
-from workbench.outputs import Encoding, MotionChannelWriter, OutputTopics
-from workbench.tracking import Tracker, TrackerConfig
+from workbench.methods.rigid import RigidConfig
+from workbench.annotate.outputs import Encoding, MotionChannelWriter, OutputTopics
+from workbench.objects.tracking import Tracker, TrackerConfig
 
 __all__ = ["AnnotateConfig", "AnnotateSummary", "annotate_log", "default_output_path",
            "default_torch_threads"]
@@ -117,7 +117,8 @@ class AnnotateSummary:
 def default_torch_threads(cores: int | None = None) -> int:
     """torch threads for annotate on a machine with `cores` (default: this one's): the rest go to
     the stages around the model (reading and decoding, objects and encoding, compression and
-    writing: three busy threads, pinned to the CPUs torch leaves; see `workbench._placement`).
+    writing: three busy threads, pinned to the CPUs torch leaves; see
+    `workbench.annotate._placement`).
     One core for them up to 7 cores, then a quarter of the cores, at most 3 (the three threads
     could not use more). So 1 on a 2-core machine: there torch on 2 threads is ~10-15 % faster end
     to end on an idle CPU, but collapses when any other process wants a core, while 1 thread

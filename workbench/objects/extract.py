@@ -28,7 +28,8 @@ and clusters over cells without points, have no such points; on the validation l
 removed 73 % of the false objects and 15 % of the found movers (`docs/NOTES.md`, Objects). It
 needs the sweep's points: without `xyz` nothing is dropped by it.
 
-The ground gate (`published_grids`, `workbench.ground`) is for the published grids and points: a
+The ground gate (`published_grids`, `workbench.objects.ground`) is for the published grids and
+points: a
 cell whose points all lie less than `ground_gate_m` above the local ground is made static, so the
 road beside a mover is not published as moving. The clustering here sees the model's own grids
 (the gate splits clusters where it cuts road cells out of them; the body test above already drops
@@ -48,10 +49,10 @@ from sklearn.cluster import DBSCAN
 from workbench.errors import ConfigError
 from workbench.frame import MotionObject
 from workbench.grid import GridConfig, cell_centers, metric_to_cell
-from workbench.ground import gate_grids, road_only_cells
+from workbench.objects.ground import gate_grids, road_only_cells
 
 if TYPE_CHECKING:
-    from workbench.tracking import Tracker
+    from workbench.objects.tracking import Tracker
 
 __all__ = [
     "ObjectConfig",
@@ -74,7 +75,8 @@ class ObjectConfig:
     it dynamic, the velocity head says it stands still); it also decides when a box's yaw is
     flipped to agree with its velocity.
     `min_body_points` / `body_clearance_m`: the body test (module docstring); 0 points turns it off.
-    `ground_gate_m`: the ground gate of the published grids and points (`workbench.ground`): a
+    `ground_gate_m`: the ground gate of the published grids and points
+    (`workbench.objects.ground`): a
     cell holding only points less than this above the local ground is static; 0 turns it off.
     The clustering sees the ungated grids.
     `min_history`: a sweep that the model saw with fewer earlier sweeps in its state is published
@@ -286,7 +288,7 @@ def published_grids(step, xyz: np.ndarray, grid: GridConfig, config: ObjectConfi
     points: all static on a sweep the model saw with fewer than `config.min_history` earlier
     sweeps (it has seen no motion; the network is not trained on such sweeps, and on the
     validation logs it called a quarter of the static points of a first sweep moving), otherwise
-    with the ground gate applied (`workbench.ground`; off when `config.ground_gate_m` is 0).
+    with the ground gate applied (`workbench.objects.ground`; off when `config.ground_gate_m` is 0).
     `xyz`: the sweep's points, `cells` their `point_cell_index` when already known."""
     if step.history < config.min_history:
         return step._replace(velocity=np.zeros_like(step.velocity),

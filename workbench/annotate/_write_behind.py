@@ -6,7 +6,8 @@ chunking, CRCs, compression, file I/O). The model (torch), numpy's large array o
 zstd/lz4 and file I/O release the GIL, so on a machine with a core beside the model's the stages
 run at the same time instead of one after the other. Every queue is bounded, so memory stays
 flat whatever the log's length: a fast stage waits for a slow one. Where the stage threads
-run (CPUs, priority) is `workbench._placement`'s business: both take an `on_start` that their
+run (CPUs, priority) is `workbench.annotate._placement`'s business: both take an `on_start` that
+their
 thread calls first.
 """
 

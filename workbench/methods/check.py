@@ -3,7 +3,8 @@
 - `amdnet`: the network's grids as published so far (the ground gate, and nothing moves before
   the network has seen `min_history` earlier sweeps).
 - `rigid`: no network: every non-ground cluster of the sweep and the previous one is fitted by a
-  rigid motion (`workbench.rigid`); only motions that clearly beat zero motion are published.
+  rigid motion (`workbench.methods.rigid`); only motions that clearly beat zero motion are
+  published.
 - `hybrid` (the default): the network proposes (clusters holding its moving cells, with its
   velocity as a hypothesis), the rigid check disposes: a cluster that fits zero motion about as
   well is published static, one that fits its own rigid motion gets that motion. Clusters the
@@ -25,7 +26,7 @@ import numpy as np
 
 from workbench.errors import InputError
 from workbench.grid import GridConfig
-from workbench.rigid import RigidConfig, rigid_motion
+from workbench.methods.rigid import RigidConfig, rigid_motion
 
 __all__ = ["Method", "MotionCheck", "PublishedStep", "StaticStream", "published_tracker"]
 
@@ -44,7 +45,7 @@ class PublishedStep(NamedTuple):
     """A step result as published: `velocity` (2, H, W) m/s, `dynamic_prob` (H, W) (both in the
     stream's layout), `reset`, `history` as the stream said; `point_velocity` (N, 2) float32 and
     `point_dynamic` (N,) bool when decided per point (rigid, hybrid), else None (read the grid);
-    `point_loose` (N,) bool with them: `workbench.rigid.RigidResult.point_loose`."""
+    `point_loose` (N,) bool with them: `workbench.methods.rigid.RigidResult.point_loose`."""
 
     velocity: np.ndarray
     dynamic_prob: np.ndarray
