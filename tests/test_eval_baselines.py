@@ -125,3 +125,13 @@ def test_unknown_baseline_names_are_rejected():
     """A typo lists the baselines there are."""
     with pytest.raises(InputError, match="icp-global"):
         make_baseline("icp")
+
+
+def test_eval_lists_every_method_name_it_takes_for_a_typo():
+    """`build_methods` (the CLI's --baselines) names the rigid method and FlowNet3D too, before
+    loading anything."""
+    from workbench.eval.runner import build_methods
+
+    with pytest.raises(InputError, match="'rigid', 'flownet3d'") as err:
+        build_methods({}, ["zero", "flownet"])
+    assert "['flownet']" in str(err.value)

@@ -438,10 +438,14 @@ def build_methods(weights: dict[str, str | os.PathLike] | None = None,
     the rigid-motion method alone, "flownet3d" the shipped FlowNet3D weights (`workbench.flownet3d`).
 
     The oracle uses `oracle_grid`, else the first AMDNet checkpoint's grid, else the default grid."""
-    from workbench.eval.baselines import make_baseline
+    from workbench.eval.baselines import Baseline, make_baseline
     from workbench.flownet3d import FlowNet3DMethod, default_flownet3d_path, is_flownet3d_checkpoint
     from workbench.grid import GridConfig
 
+    known = [b.value for b in Baseline] + ["rigid", "flownet3d"]
+    unknown = [b for b in baselines if b not in known]
+    if unknown:  # before any checkpoint is loaded
+        raise InputError(f"unknown baseline(s) {unknown}; expected some of {known}")
     methods: list[Method] = []
     amdnet = {}
     for name, path in (weights or {}).items():
