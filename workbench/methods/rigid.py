@@ -94,11 +94,14 @@ class RigidConfig:
     # fitted only when it stands `slow_min_height_m` tall (a walker; not a bump of rough ground
     # seen anew), and, with `slow_unproposed` False, in hybrid only when the network proposed it
     # (cheaper, fewer slow walkers found); it is accepted by `accept_ratio`, `slow_gain` and
-    # `min_inliers` with a motion under still_m.
+    # `min_inliers` with a motion under still_m, and ICP starts only from a vote that scores
+    # below `slow_icp_ratio` x zero motion's (a tree or a facade that votes ~0 is not refined
+    # into a small false motion).
     proposal_still_fraction: float = 0.02
     slow_min_height_m: float = 1.0
     slow_gain: float = 0.0
     slow_unproposed: bool = True
+    slow_icp_ratio: float = 0.95
     max_yaw_deg: float = 15.0
     min_speed_mps: float = 0.5
     seed: int = 0
@@ -247,12 +250,20 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         for t in hyps:
             if t is None or not np.all(np.isfinite(t)):
                 continue
-            for T in (_planar(0.0, t), icp(t)):
-                if T is None or np.linalg.norm(T[:2, 3]) > reach:
-                    continue
-                s, inl = _score(cs, pp_tree, T, c)
-                if s < best_score:
-                    best, best_score, best_in = T, s, inl
+            planar = _planar(0.0, t)
+            if np.linalg.norm(t[:2]) > reach:
+                continue
+            s, inl = _score(cs, pp_tree, planar, c)
+            if s < best_score:
+                best, best_score, best_in = planar, s, inl
+            if slow and s > c.slow_icp_ratio * score0:
+                continue  # a slow cluster's vote that barely beats zero motion: no ICP from it
+            T = icp(t)
+            if T is None or np.linalg.norm(T[:2, 3]) > reach:
+                continue
+            s, inl = _score(cs, pp_tree, T, c)
+            if s < best_score:
+                best, best_score, best_in = T, s, inl
         if best is None:
             continue
         yaw = np.degrees(abs(np.arctan2(best[1, 0], best[0, 0])))
