@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from readers.mcap_io import McapSource  # noqa: E402
+from readers.writer import copy_without_topics  # noqa: E402
 from workbench.annotate import AnnotateConfig, annotate_log  # noqa: E402
 from workbench.eval.metrics import FlowStats, MetricsConfig  # noqa: E402
 from workbench.eval.runner import _points_gt  # noqa: E402
@@ -106,23 +107,6 @@ def score_kitti(frames: list) -> list[dict]:
     return rows
 
 
-def drop_tf(log: Path, out: Path) -> None:
-    from readers.writer import LogWriter
-
-    source = McapSource(log)
-    with LogWriter(out, overwrite=True) as w:
-        ids = {}
-        for schema, channel, message in source.iter_messages():
-            if channel.topic in ("/tf", "/tf_static"):
-                continue
-            if channel.id not in ids:
-                sid = w.mcap.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.id] = w.mcap.register_channel(channel.topic, channel.message_encoding,
-                                                          sid, dict(channel.metadata))
-            w.write_raw(ids[channel.id], message.data, message.log_time, message.publish_time,
-                        sequence=message.sequence)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--method", action="append", choices=[m.value for m in Method])
@@ -149,7 +133,7 @@ def main() -> None:
             kitti = tmp / "kitti.mcap"
             import_kitti(args.kitti, kitti)
             if args.no_tf:
-                drop_tf(kitti, tmp / "kitti_no_tf.mcap")
+                copy_without_topics(kitti, tmp / "kitti_no_tf.mcap", ("/tf", "/tf_static"))
                 kitti = tmp / "kitti_no_tf.mcap"
         for method in methods:
             report = {"method": method.value, "ego_motion": mode.value, "rigid": args.rigid}

@@ -34,7 +34,7 @@ from readers._mcap_write import CODECS, ChunkedMcapWriter, nbytes
 from readers.ros2_msgdefs import msgdef
 from workbench.errors import ConfigError, OutputExistsError, OutputWriteError, WorkbenchError
 
-__all__ = ["Compression", "LogWriter", "atomic_path", "remove_stale_temps"]
+__all__ = ["Compression", "LogWriter", "atomic_path", "copy_without_topics", "remove_stale_temps"]
 
 _WRITEBACK_BYTES = 32 * 1024 * 1024
 
@@ -445,3 +445,25 @@ class LogWriter:
             create_time=time.time_ns() if create_time_ns is None else create_time_ns,
             log_time=log_time_ns, name=name, media_type=media_type, data=data,
         )
+
+
+def copy_without_topics(src: str | os.PathLike, out: str | os.PathLike, topics, *,
+                        overwrite: bool = False) -> Path:
+    """`src`'s messages, byte for byte with their times and sequence numbers, written to `out`
+    without those on `topics` (e.g. ``("/tf", "/tf_static")``: the log without a pose source)."""
+    from readers.mcap_io import McapSource
+
+    drop = set(topics)
+    with LogWriter(out, overwrite=overwrite) as w:
+        ids: dict[int, int] = {}  # input channel id -> output channel id, one for one
+        for schema, channel, message in McapSource(src).iter_messages():
+            if channel.topic in drop:
+                continue
+            if channel.id not in ids:
+                sid = w.schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.mcap.register_channel(channel.topic, channel.message_encoding,
+                                                          sid, dict(channel.metadata))
+            w.write_raw(ids[channel.id], message.data, message.log_time, message.publish_time,
+                        sequence=message.sequence)
+    return Path(out)
+

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from readers.mcap_io import McapSource
-from readers.writer import LogWriter
+from readers.writer import copy_without_topics
 from workbench.annotate import AnnotateConfig, annotate_log
 from workbench.importers import import_kitti
 
@@ -28,19 +27,7 @@ def kitti(tmp_path_factory) -> Path:
 
 def _without_tf(src: Path, out: Path) -> Path:
     """The log with /tf and /tf_static dropped: no pose source left."""
-    source = McapSource(src)
-    with LogWriter(out) as w:
-        ids = {}
-        for schema, channel, message in source.iter_messages():
-            if channel.topic in ("/tf", "/tf_static"):
-                continue
-            if channel.id not in ids:
-                sid = w.mcap.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.id] = w.mcap.register_channel(channel.topic, channel.message_encoding,
-                                                          sid, dict(channel.metadata))
-            w.write_raw(ids[channel.id], message.data, message.log_time, message.publish_time,
-                        sequence=message.sequence)
-    return out
+    return copy_without_topics(src, out, ("/tf", "/tf_static"))
 
 
 def _annotated(log: Path, out: Path):
