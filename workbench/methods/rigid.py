@@ -92,15 +92,12 @@ class RigidConfig:
     # A slow cluster (fewer than `still_fraction`, or `proposal_still_fraction` of a proposal, of
     # its points farther than `still_m` from the last sweep: under still_m / dt, 2.5 m/s) is
     # fitted only when it stands `slow_min_height_m` tall (a walker; not a bump of rough ground
-    # seen anew), and, with `slow_unproposed` False, in hybrid only when the network proposed it
-    # (cheaper, fewer slow walkers found); it is accepted by `accept_ratio`, `slow_gain` and
-    # `min_inliers` with a motion under still_m, and ICP starts only from a vote that scores
-    # below `slow_icp_ratio` x zero motion's (a tree or a facade that votes ~0 is not refined
-    # into a small false motion).
+    # seen anew); it is accepted by `accept_ratio`, `slow_gain` and `min_inliers` with a motion
+    # under still_m, and ICP starts only from a vote that scores below `slow_icp_ratio` x zero
+    # motion's (a tree or a facade that votes ~0 is not refined into a small false motion).
     proposal_still_fraction: float = 0.02
     slow_min_height_m: float = 1.0
     slow_gain: float = 0.0
-    slow_unproposed: bool = True
     slow_icp_ratio: float = 0.95
     max_yaw_deg: float = 15.0
     min_speed_mps: float = 0.5
@@ -228,8 +225,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         proposed = bool(proposed_ids[k])
         far = float(np.mean(~np.isfinite(d0)))
         slow = far < (c.proposal_still_fraction if proposed else c.still_fraction)
-        if slow and (float(cur_h[ci].max()) < c.slow_min_height_m
-                     or (candidates is not None and not proposed and not c.slow_unproposed)):
+        if slow and float(cur_h[ci].max()) < c.slow_min_height_m:
             continue
         fitted += 1
         # A slow cluster's points are within still_m of the last sweep's: so is its motion.
