@@ -53,6 +53,27 @@ def test_touching_blobs_with_equal_velocities_stay_one_object():
     np.testing.assert_allclose(objects[0].size_m[:2], [4.0, 1.6], atol=1e-6)
 
 
+def test_the_pieces_of_one_rigid_body_are_one_object():
+    """A truck's side seen as three slivers with 0.8 m gaps: three objects from the cells alone,
+    one truck-long object when the rigid check says they are one body; a second body beside it
+    stays its own object, and a lone cell of the body (DBSCAN noise) stays out."""
+    pieces = [_rect_mask(x, 2.0, 2.0, 0.4) for x in (-3.4, -0.6, 2.2)]  # x from -4.4 to 3.2
+    side = pieces[0] | pieces[1] | pieces[2]
+    lone = _rect_mask(-5.1, 2.1, 0.2, 0.2)  # one cell, 0.8 m beyond the first piece
+    other = _rect_mask(0.0, -3.0, 4.0, 1.6)
+    velocity, prob = _frame([(side | lone, (7.0, 0.0)), (other, (7.0, 0.0))])
+    assert len(extract_objects(velocity, prob, GRID, None)) == 4  # the lone cell is noise
+    bodies = np.zeros(GRID.shape, np.int32)
+    bodies[side | lone] = 3
+    bodies[other] = 1
+    objects = extract_objects(velocity, prob, GRID, None, bodies=bodies)
+    assert len(objects) == 2
+    truck = max(objects, key=lambda o: o.center_m[1])
+    assert truck.num_cells == side.sum()
+    np.testing.assert_allclose(truck.size_m[:2], [7.6, 0.4], atol=0.21)
+    np.testing.assert_allclose(truck.velocity_mps, [7.0, 0.0], atol=1e-6)
+
+
 def test_rotated_rectangle_box_recovers_yaw_and_size():
     """A 4.4 m x 1.8 m car rotated by 30 degrees gets its yaw and size back within a cell."""
     yaw = np.deg2rad(30.0)

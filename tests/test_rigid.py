@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from workbench.grid import GridConfig
-from workbench.methods import Method, published_tracker, rasterise
+from workbench.methods import Method, published_tracker, rasterise, rasterise_bodies
 from workbench.methods.rigid import RigidConfig, height_above_ground, rigid_motion
 from workbench.objects.tracking import TrackerConfig
 
@@ -53,6 +53,13 @@ def test_a_moving_car_gets_its_velocity_and_the_static_world_stays_still():
     assert not res.point_dynamic[~is_car].any()
     moving = body & res.point_dynamic  # the velocity the car's published points carry
     np.testing.assert_allclose(res.point_velocity[moving].mean(axis=0), [8.0, 0.0], atol=0.4)
+    # One body, numbered on exactly the published points; its cells carry it into the objects.
+    assert np.array_equal(res.point_body > 0, res.point_dynamic)
+    assert set(np.unique(res.point_body[res.point_dynamic])) == {1}
+    bodies = rasterise_bodies(GRID, curr, res.point_body)
+    assert set(np.unique(bodies)) == {0, 1}
+    assert (rasterise(GRID, curr, res.point_velocity, res.point_dynamic)[1] > 0).sum() == \
+        (bodies > 0).sum()
 
 
 def test_the_ego_motion_is_taken_out_before_the_check():
@@ -92,8 +99,54 @@ def test_a_proposed_mover_is_accepted_with_the_fitted_velocity():
     res = rigid_motion(curr, prev, np.eye(4), DT, GRID, candidates=is_car,
                        proposed_velocity=proposed)
     body = is_car & (curr[:, 2] > -1.8 + 0.3)
-    np.testing.assert_allclose(res.point_velocity[body].mean(axis=0), [8.0, 0.0], atol=0.4)
+    published = body & res.point_dynamic
+    assert published.sum() > 0.9 * body.sum()
+    np.testing.assert_allclose(res.point_velocity[published].mean(axis=0), [8.0, 0.0], atol=0.4)
     assert not res.point_dynamic[~is_car].any()
+
+
+def test_a_turning_bus_far_away_gets_its_turn():
+    """A 12 m bus 24 m ahead turning 4 degrees in a sweep: the fit runs about the bus, so the turn
+    does not make it wander, and its published points get their own velocities (the ends of the
+    bus move 0.4 m/s apart from its middle)."""
+    rng = np.random.default_rng(5)
+    prev, _ = scene(rng, 0.0, car=False)
+    curr, _ = scene(rng, 0.0, car=False)
+    c0, turn = np.array([24.0, 2.0]), np.radians(4.0)
+    c1 = c0 + 0.8 * np.array([np.cos(turn / 2), np.sin(turn / 2)])
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    bus_prev = _box_shell(rng, 3000, c0, (12.0, 2.5, 3.0))
+    bus = _box_shell(rng, 3000, (0.0, 0.0), (12.0, 2.5, 3.0))
+    bus[:, :2] = bus[:, :2] @ rot.T + c1
+    curr = np.r_[curr, bus].astype(np.float32)
+    is_bus = np.r_[np.zeros(len(curr) - len(bus), bool), np.ones(len(bus), bool)]
+    res = rigid_motion(curr, np.r_[prev, bus_prev].astype(np.float32), np.eye(4), DT, GRID)
+    published = is_bus & res.point_dynamic
+    assert res.accepted == 1 and published.sum() > 0.6 * is_bus.sum()
+    was = (curr[:, :2] - c1) @ rot + c0  # each point one sweep ago
+    truth = (curr[:, :2] - was) / DT
+    err = np.linalg.norm(res.point_velocity[published] - truth[published], axis=1)
+    assert err.mean() < 0.2
+    assert not res.point_dynamic[~is_bus].any()
+
+
+def test_a_van_that_turns_on_the_spot_is_not_published():
+    """A 4.5 m van that turns 6 degrees about its middle while moving 8 cm: a turn on a 0.8 m
+    radius, which nothing that steers does (a static thing under a small pose error fits such
+    motions). The same fit is published without the rule."""
+    rng = np.random.default_rng(0)
+    prev, _ = scene(rng, 0.0, car=False)
+    curr, _ = scene(rng, 0.0, car=False)
+    c0, turn = np.array([10.0, -3.0]), np.radians(6.0)
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    van_prev = _box_shell(rng, 2000, c0, (4.5, 2.0, 2.0))
+    van = _box_shell(rng, 2000, (0.0, 0.0), (4.5, 2.0, 2.0))
+    van[:, :2] = van[:, :2] @ rot.T + c0 + (0.08, 0.0)
+    prev, curr = np.r_[prev, van_prev].astype(np.float32), np.r_[curr, van].astype(np.float32)
+    is_van = np.r_[np.zeros(len(curr) - len(van), bool), np.ones(len(van), bool)]
+    assert not rigid_motion(curr, prev, np.eye(4), DT, GRID).point_dynamic.any()
+    unruled = rigid_motion(curr, prev, np.eye(4), DT, GRID, RigidConfig(min_turn_radius_m=0.0))
+    assert unruled.point_dynamic[is_van].mean() > 0.8
 
 
 def test_canopy_above_the_road_is_not_a_candidate():

@@ -14,8 +14,9 @@ from workbench import lazy_exports
 
 if TYPE_CHECKING:
     from workbench.methods.check import (Method, MotionCheck, PublishedStep, StaticStream,
-                                         check_method, published_tracker, rasterise)
+                                         check_method, published_tracker, rasterise,
+                                         rasterise_bodies)
 
 __all__ = ["Method", "MotionCheck", "PublishedStep", "StaticStream", "check_method",
-           "published_tracker", "rasterise"]
+           "published_tracker", "rasterise", "rasterise_bodies"]
 __getattr__ = lazy_exports(__name__, dict.fromkeys(__all__, "check"))

@@ -45,7 +45,9 @@ class PublishedStep(NamedTuple):
     """A step result as published: `velocity` (2, H, W) m/s, `dynamic_prob` (H, W) (both in the
     stream's layout), `reset`, `history` as the stream said; `point_velocity` (N, 2) float32 and
     `point_dynamic` (N,) bool when decided per point (rigid, hybrid), else None (read the grid);
-    `point_loose` (N,) bool with them: `workbench.methods.rigid.RigidResult.point_loose`."""
+    `point_loose` (N,) bool with them: `workbench.methods.rigid.RigidResult.point_loose`;
+    `bodies` (H, W) int32 with them: the rigid body (`RigidResult.point_body`) of a cell's moving
+    points, 0 elsewhere, so that the objects keep one body whole."""
 
     velocity: np.ndarray
     dynamic_prob: np.ndarray
@@ -54,6 +56,7 @@ class PublishedStep(NamedTuple):
     point_velocity: np.ndarray | None = None
     point_dynamic: np.ndarray | None = None
     point_loose: np.ndarray | None = None
+    bodies: np.ndarray | None = None
 
 
 class StaticStream:
@@ -114,7 +117,7 @@ class MotionCheck:
         n = len(sweep.xyz)
         none = PublishedStep(np.zeros((2, H, W), np.float32), np.zeros((H, W), np.float32),
                              step.reset, step.history, np.zeros((n, 2), np.float32),
-                             np.zeros(n, bool), np.zeros(n, bool))
+                             np.zeros(n, bool), np.zeros(n, bool), np.zeros((H, W), np.int32))
         if prev is None or step.history < 1:
             return none
         dt_s = (int(sweep.t_ns) - int(prev.t_ns)) * 1e-9
@@ -140,7 +143,8 @@ class MotionCheck:
         velocity, dynamic_prob = rasterise(self.grid, sweep.xyz, res.point_velocity,
                                            res.point_dynamic)
         return PublishedStep(velocity, dynamic_prob, step.reset, step.history,
-                             res.point_velocity, res.point_dynamic, res.point_loose)
+                             res.point_velocity, res.point_dynamic, res.point_loose,
+                             rasterise_bodies(self.grid, sweep.xyz, res.point_body))
 
 
 def published_tracker(method: Method, tracker):
@@ -174,6 +178,21 @@ def rasterise(grid: GridConfig, xyz: np.ndarray, point_velocity: np.ndarray,
         velocity[k][hit] /= counts[hit]
     dynamic[hit] = 1.0
     return velocity.reshape(2, H, W), dynamic.reshape(H, W)
+
+
+def rasterise_bodies(grid: GridConfig, xyz: np.ndarray, point_body: np.ndarray) -> np.ndarray:
+    """(H, W) int32: the body number of a cell's moving points (the largest where a cell holds
+    two bodies' points), 0 where it holds none."""
+    from workbench.objects import point_cell_index
+
+    H, W = grid.shape
+    bodies = np.zeros(H * W, np.int32)
+    moving = np.flatnonzero(point_body > 0)
+    if len(moving):
+        cells = point_cell_index(grid, xyz[moving])
+        ok = cells >= 0
+        np.maximum.at(bodies, cells[ok], point_body[moving[ok]])
+    return bodies.reshape(H, W)
 
 
 def check_method(method) -> Method:

@@ -24,15 +24,16 @@ ego motion (`workbench.odometry`), both in the current sensor frame:
    walker; not a bump of rough ground seen anew), and only motions under still_m count; others
    are static without a fit.
 4. The fit: translations voted by a 2-D histogram of point displacements (`vote_bin_m` bins,
-   up to `max_speed_mps` x dt), the peak refined by point-to-point ICP (`small_gicp`); in
-   `hybrid` the network's mean velocity is a second hypothesis. The score of a motion is the
-   mean nearest distance of the cluster's current points to its moved previous points, capped at
-   `score_cap_m`.
+   up to `max_speed_mps` x dt), the peak refined by point-to-point ICP (`small_gicp`, about the
+   cluster's centre); in `hybrid` the network's mean velocity is a second hypothesis. The score
+   of a motion is the mean nearest distance of the cluster's current points to its moved
+   previous points, capped at `score_cap_m`.
 5. Accepted only when the motion clearly beats zero motion: score(T) <= `accept_ratio` x
    score(0), the share of current points within `inlier_m` of a moved previous point at least
    `min_inliers` and `accept_gain` above zero motion's (`proposal_*` for a proposal, `slow_gain`
    for a slow cluster: a 10 cm step leaves most points within `inlier_m` either way), a yaw below
-   `max_yaw_deg` a sweep, and a speed of at least `min_speed_mps`.
+   `max_yaw_deg` a sweep (and, for a cluster 2 m long or more, below its travel over
+   `min_turn_radius_m`), and a speed of at least `min_speed_mps`.
 
 Outputs are per point (the cluster's rigid flow over dt, as a velocity), so a static wall beside
 a mover stays static although it shares the mover's grid cells.
@@ -92,14 +93,22 @@ class RigidConfig:
     # A slow cluster (fewer than `still_fraction`, or `proposal_still_fraction` of a proposal, of
     # its points farther than `still_m` from the last sweep: under still_m / dt, 2.5 m/s) is
     # fitted only when it stands `slow_min_height_m` tall (a walker; not a bump of rough ground
-    # seen anew); it is accepted by `accept_ratio`, `slow_gain` and `min_inliers` with a motion
+    # seen anew); it is accepted by `slow_ratio`, `slow_gain` and `min_inliers` with a motion
     # under still_m, and ICP starts only from a vote that scores below `slow_icp_ratio` x zero
     # motion's (a tree or a facade that votes ~0 is not refined into a small false motion).
+    # `slow_ratio` is stricter than `accept_ratio`: parked cars on the KITTI sample, under the
+    # poses' few centimetres of residual, fit 6-10 cm motions at 0.64-0.79 x zero motion's score,
+    # where the simulated walkers score a median 0.46.
     proposal_still_fraction: float = 0.02
     slow_min_height_m: float = 1.0
     slow_gain: float = 0.0
+    slow_ratio: float = 0.75
     slow_icp_ratio: float = 0.95
     max_yaw_deg: float = 15.0
+    # A cluster at least 2 m long turns by at most its travel over this radius: what steers turns
+    # with its travel, and a van that fits 5 degrees while moving 11 cm is a static van under a
+    # pose error. Shorter clusters (walkers) may turn as they like.
+    min_turn_radius_m: float = 2.0
     min_speed_mps: float = 0.5
     seed: int = 0
 
@@ -120,7 +129,8 @@ class RigidResult(NamedTuple):
     run), `accepted` (clusters published moving); `point_loose` (N,) bool: the points that would
     move with the acceptance margins of unproposed clusters opened to "beats zero motion at
     all" (`accept_ratio` 1, `accept_gain` 0, `min_inliers` 0): the accepted ones and the
-    ambiguous ones (pseudo-labels ignore the latter)."""
+    ambiguous ones (pseudo-labels ignore the latter); `point_body` (N,) int32: the points
+    published moving numbered by their cluster (one rigid body each: 1, 2, ...), 0 elsewhere."""
 
     point_velocity: np.ndarray
     point_dynamic: np.ndarray
@@ -128,6 +138,7 @@ class RigidResult(NamedTuple):
     fitted: int
     accepted: int
     point_loose: np.ndarray
+    point_body: np.ndarray
 
 
 def height_above_ground(xy: np.ndarray, z: np.ndarray, cell_m: float = 1.0) -> np.ndarray:
@@ -165,8 +176,9 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
     velocity = np.zeros((n, 2), np.float32)
     dynamic = np.zeros(n, bool)
     loose = np.zeros(n, bool)
+    body = np.zeros(n, np.int32)
     if dt_s <= 0 or n == 0 or len(prev_xyz) == 0:
-        return RigidResult(velocity, dynamic, 0, 0, 0, dynamic.copy())
+        return RigidResult(velocity, dynamic, 0, 0, 0, loose, body)
     c = config
     prev = transform_points(curr_from_prev, np.asarray(prev_xyz)[:, :3].astype(np.float32))
 
@@ -203,7 +215,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         cand = np.bincount(cur_label, weights=np.asarray(candidates, bool), minlength=count + 1)
         proposed_ids[ids] = (cand[ids] >= 5) | (cand[ids] >= n_cur[ids] / 3)
     if len(ids) == 0:
-        return RigidResult(velocity, dynamic, 0, 0, 0, dynamic.copy())
+        return RigidResult(velocity, dynamic, 0, 0, 0, loose, body)
 
     pv = None if proposed_velocity is None else np.asarray(proposed_velocity)  # once, not per cluster
     fitted = accepted = 0
@@ -243,6 +255,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         score0, in0 = _score(cs, pp_tree, np.eye(4), c)
         best, best_score, best_in = None, np.inf, 0.0
         icp = _Icp(cp, pp, c)
+        centre = icp.centre
         for t in hyps:
             if t is None or not np.all(np.isfinite(t)):
                 continue
@@ -255,7 +268,7 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
             if slow and s > c.slow_icp_ratio * score0:
                 continue  # a slow cluster's vote that barely beats zero motion: no ICP from it
             T = icp(t)
-            if T is None or np.linalg.norm(T[:2, 3]) > reach:
+            if T is None or np.linalg.norm(_shift(T, centre)) > reach:
                 continue
             s, inl = _score(cs, pp_tree, T, c)
             if s < best_score:
@@ -263,10 +276,13 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         if best is None:
             continue
         yaw = np.degrees(abs(np.arctan2(best[1, 0], best[0, 0])))
-        ratio, gain, least = ((c.accept_ratio, c.slow_gain, c.min_inliers) if slow else
+        ratio, gain, least = ((c.slow_ratio, c.slow_gain, c.min_inliers) if slow else
                               (c.proposal_ratio, c.proposal_gain, c.proposal_min_inliers)
                               if proposed else (c.accept_ratio, c.accept_gain, c.min_inliers))
-        shape_ok = yaw <= c.max_yaw_deg and np.linalg.norm(best[:2, 3]) <= max_shift
+        shift = float(np.linalg.norm(_shift(best, centre)))
+        half = 0.5 * float(np.hypot(*ext))
+        shape_ok = (yaw <= c.max_yaw_deg and shift <= max_shift
+                    and (half < 1.0 or np.radians(yaw) * c.min_turn_radius_m <= shift))
         strict_ok = (shape_ok and best_score <= ratio * score0 and best_in - in0 >= gain
                      and best_in >= least)
         if not (strict_ok or (shape_ok and not proposed and best_score <= score0
@@ -289,7 +305,8 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
             accepted += 1
             velocity[ci[moves]] = v[moves]
             dynamic[ci[moves]] = True
-    return RigidResult(velocity, dynamic, len(ids), fitted, accepted, loose)
+            body[ci[moves]] = accepted
+    return RigidResult(velocity, dynamic, len(ids), fitted, accepted, loose, body)
 
 
 _EIGHT = np.ones((3, 3), bool)
@@ -355,16 +372,19 @@ def _vote(cp: np.ndarray, pp: np.ndarray, c: RigidConfig, max_shift: float,
 class _Icp:
     """Point-to-point ICP of a cluster's previous points onto its current ones (`small_gicp`),
     from a translation: both clouds are voxelised, and the target's tree built, once a cluster
-    for all its hypotheses."""
+    for all its hypotheses. The fit runs about the cluster's centre (`centre`): about the sensor
+    a turn of 2 degrees moves a cluster 30 m away by a metre more than its own motion, and every
+    fit with a turn far from the sensor would be dropped as wandering."""
 
     def __init__(self, cp: np.ndarray, pp: np.ndarray, c: RigidConfig) -> None:
         import small_gicp
 
         self._sg, self._c = small_gicp, c
-        self._target = small_gicp.voxelgrid_sampling(np.ascontiguousarray(cp, np.float64),
-                                                     c.icp_voxel_m)
-        self._source = small_gicp.voxelgrid_sampling(np.ascontiguousarray(pp, np.float64),
-                                                     c.icp_voxel_m)
+        self.centre = cp.mean(axis=0).astype(np.float64)
+        self._target = small_gicp.voxelgrid_sampling(
+            np.ascontiguousarray(cp - self.centre, np.float64), c.icp_voxel_m)
+        self._source = small_gicp.voxelgrid_sampling(
+            np.ascontiguousarray(pp - self.centre, np.float64), c.icp_voxel_m)
         self._ok = min(self._target.size(), self._source.size()) >= _ICP_MIN_POINTS
         self._tree = small_gicp.KdTree(self._target) if self._ok else None
 
@@ -372,7 +392,8 @@ class _Icp:
         """The fit from the translation `t`, keeping only yaw and the planar shift (a mover turns
         about z and keeps its height). None (keep `t`) for clusters of fewer than
         `_ICP_MIN_POINTS` voxels and for a result that wanders more than
-        `icp_max_correspondence_m` from `t`."""
+        `icp_max_correspondence_m` from `t` (the shift of the cluster's centre). The result
+        is in the sensor frame."""
         if not self._ok:
             return None
         c = self._c
@@ -386,7 +407,15 @@ class _Icp:
         if not np.all(np.isfinite(T)) or \
                 np.linalg.norm(T[:2, 3] - init[:2, 3]) > c.icp_max_correspondence_m:
             return None
-        return _planar(float(np.arctan2(T[1, 0], T[0, 0])), T[:2, 3])
+        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+        rot = _planar(yaw, (0.0, 0.0))[:2, :2]
+        return _planar(yaw, T[:2, 3] + self.centre[:2] - rot @ self.centre[:2])
+
+
+def _shift(T: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(2,) how far the planar motion T moves the point `centre` (the cluster's): a turn about
+    the sensor moves a far cluster more than its own motion does."""
+    return T[:2, :2] @ centre[:2] + T[:2, 3] - centre[:2]
 
 
 def _planar(yaw: float, t_xy) -> np.ndarray:

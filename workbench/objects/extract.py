@@ -206,12 +206,16 @@ def extract_objects(
     config: ObjectConfig = ObjectConfig(),
     *,
     point_cells: np.ndarray | None = None,
+    bodies: np.ndarray | None = None,
 ) -> list[MotionObject]:
     """Moving objects of one BEV frame, in the sensor frame of its sweep.
 
     `velocity` (2, H, W) m/s (vx, vy), masked by the segmentation (NaN cells are ignored);
     `dynamic_prob` (H, W) in [0, 1]; `xyz` (N, 3) the sweep's points (for box heights) or None;
-    `point_cells` (N,) `point_cell_index(grid, xyz)` when the caller has it already.
+    `point_cells` (N,) `point_cell_index(grid, xyz)` when the caller has it already;
+    `bodies` (H, W) int, the rigid check's bodies (`workbench.methods.PublishedStep.bodies`, 0
+    for none) or None: the clusters that share a body are one object (a truck's side with gaps
+    in it is one truck, not three slivers).
     Returns one `MotionObject` per cluster, ordered by decreasing size (cells), `track_id` -1.
     """
     H, W = grid.shape
@@ -235,6 +239,8 @@ def extract_objects(
     vel = velocity[:, rows, cols].T.astype(np.float64)  # (M, 2)
     features = np.concatenate([xy, config.velocity_scale_s * vel], axis=1)  # (M, 4)
     labels = DBSCAN(eps=config.dbscan_eps_m, min_samples=config.dbscan_min_samples).fit_predict(features)
+    if bodies is not None:
+        labels = _join_bodies(labels, np.asarray(bodies)[rows, cols])
 
     keep = labels >= 0
     if not keep.any():
@@ -282,6 +288,26 @@ def extract_objects(
     ) for (centre, size_lw, yaw, v_mean, count), b, t in zip(boxes, bottom.tolist(), top.tolist())]
 
 
+def _join_bodies(labels: np.ndarray, body: np.ndarray) -> np.ndarray:
+    """(M,) cluster labels (-1 noise) of the dynamic cells with the clusters that share a body
+    (`body` (M,) > 0) made one. Noise stays noise: a body of scattered cells is no object."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    on = body > 0
+    if not on.any():
+        return labels
+    n_labels = int(labels.max()) + 1
+    _, body_node = np.unique(body[on], return_inverse=True)
+    body_node = body_node + n_labels  # graph nodes: the clusters, then the bodies
+    n = int(body_node.max()) + 1
+    clustered = labels[on] >= 0
+    edges = coo_matrix((np.ones(int(clustered.sum())), (labels[on][clustered], body_node[clustered])),
+                       shape=(n, n))
+    _, component = connected_components(edges, directed=False)
+    return np.where(labels >= 0, component[np.maximum(labels, 0)], -1)
+
+
 def published_grids(step, xyz: np.ndarray, grid: GridConfig, config: ObjectConfig,
                     cells: np.ndarray | None = None):
     """The `MotionStream` step result whose grids annotate publishes and reads back at the
@@ -314,7 +340,7 @@ def published_objects(step, sweep, grid: GridConfig, objects: ObjectConfig, trac
         found = []
     else:
         found = extract_objects(step.velocity, step.dynamic_prob, grid, sweep.xyz, objects,
-                                point_cells=cells)
+                                point_cells=cells, bodies=getattr(step, "bodies", None))
     return tracker.update_objects(sweep.t_ns, found, sweep.world_from_sensor)
 
 
