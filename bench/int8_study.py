@@ -26,61 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from readers import open_log
 from workbench.eval import EvalConfig, ModelMethod, evaluate, simulate_benchmark
-from workbench.grid import curr_from_prev
-from workbench.inputs import InputAdapter
 from workbench.model import MotionStream, default_weights_path, load_checkpoint
+from workbench.model.quantize import quantize_step
 from workbench.model.runtime import OnnxStep
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
-
-
-def _calibration_feeds(step: OnnxStep, model, log: Path, count: int) -> list[dict]:
-    """The graph's inputs over the first `count` sweeps of `log`, the state carried by the fp32 graph."""
-    adapter, grid = InputAdapter(model.config.point_features), step.grid
-    net = MotionStream(model).model  # the inference copy: voxelisation as the stream does it
-    feeds, hidden, last = [], None, None
-    for sweep in open_log(log).sweeps():
-        pts = torch.from_numpy(adapter(sweep))
-        voxels = net.voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), grid, 1)
-        cfp = None if last is None else torch.from_numpy(curr_from_prev(last, sweep.world_from_sensor)[None])
-        feeds.append(step.feeds(voxels, hidden, cfp))
-        hidden = torch.from_numpy(step.session.run(["hidden"], feeds[-1])[0])
-        last = sweep.world_from_sensor
-        if len(feeds) == count:
-            break
-    return feeds
-
-
-def _backbone_convs(fp32: Path) -> list[str]:
-    """The names of the graph's Conv nodes inside the ResNet18-FPN (the exporter's name scopes)."""
-    import onnx
-
-    graph = onnx.load(str(fp32), load_external_data=False).graph
-    return [n.name for n in graph.node if n.op_type == "Conv"
-            and any("net.backbone" in p.value for p in n.metadata_props)]
-
-
-def _quantize(fp32: Path, out: Path, feeds: list[dict], nodes: list[str] | None) -> Path:
-    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
-                                          quantize_static)
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    class Reader(CalibrationDataReader):
-        def __init__(self):
-            self.it = iter(feeds)
-
-        def get_next(self):
-            return next(self.it, None)
-
-    pre = out.with_name("pre_" + out.name)
-    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
-    quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    op_types_to_quantize=["Conv"], nodes_to_quantize=nodes,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, reduce_range=True,
-                    calibrate_method=CalibrationMethod.MinMax)
-    return out
 
 
 def _timing(graphs: dict[str, OnnxStep], model, reps: int) -> dict[str, float]:
@@ -127,11 +78,11 @@ def main() -> None:
     model, meta = load_checkpoint(default_weights_path())
     fp32 = OnnxStep(model, threads=args.threads)
     t = time.perf_counter()
-    feeds = _calibration_feeds(fp32, model, calib_log, args.calib_sweeps)
-    nodes = _backbone_convs(fp32.path) if args.scope == "backbone" else None
-    int8_path = _quantize(fp32.path, work / f"amdnet_int8_{args.scope}.onnx", feeds, nodes)
-    print(f"calibrated on {len(feeds)} sweeps of {calib_log.name}, quantized ({args.scope}"
-          f"{'' if nodes is None else f': {len(nodes)} convs'}) in {time.perf_counter() - t:.0f} s")
+    int8_path = quantize_step(model, work / f"amdnet_int8_{args.scope}.onnx", calib_log,
+                              sweeps=args.calib_sweeps, scope=args.scope, threads=args.threads,
+                              force=True)
+    print(f"calibrated on {args.calib_sweeps} sweeps of {calib_log.name}, quantized "
+          f"({args.scope}) in {time.perf_counter() - t:.0f} s")
     int8 = OnnxStep(model, threads=args.threads, graph=int8_path)
     speed = _timing({"fp32 graph": fp32, "int8 graph": int8}, model, args.reps)
     print("ms per step at 120k points (thread CPU time, median): "

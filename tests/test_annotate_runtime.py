@@ -58,3 +58,11 @@ def test_cli_refuses_an_unknown_runtime(tmp_path, capsys):
                 prog_name="workbench")
     assert e.value.code == 2
     assert "torch or onnxruntime" in capsys.readouterr().err
+
+
+def test_an_onnx_graph_is_part_of_a_batch_jobs_key(tmp_path):
+    """Another graph (an int8 copy) computes other outputs: a batch resumed with it redoes the logs."""
+    config = dataclasses.replace(AnnotateConfig(), runtime=Runtime.ONNXRUNTIME)
+    other = dataclasses.replace(config, onnx_graph=tmp_path / "int8.onnx")
+    assert config_json(config) != config_json(other)
+    assert str(tmp_path / "int8.onnx") in config_json(other)

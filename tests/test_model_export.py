@@ -204,3 +204,123 @@ def test_a_missing_onnxruntime_names_the_extra(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           env=env, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert "motion-workbench[onnx]" in done.stdout, done.stderr
+
+
+@pytest.fixture(scope="module")
+def int8_graph(graph, tmp_path_factory):
+    """The small network's step with its backbone in int8, calibrated on a short simulated drive."""
+    from workbench.model.quantize import quantize_step
+    from workbench.sim import preset_config, simulate_log
+
+    model, _ = graph
+    work = tmp_path_factory.mktemp("int8")
+    log = work / "calibration.mcap"
+    simulate_log(preset_config("demo", seed=2, duration_s=0.4), log)
+    return model, log, quantize_step(model, work / "int8.onnx", log, sweeps=3)
+
+
+def test_the_int8_graph_quantizes_the_backbone_only(graph, int8_graph):
+    """Same inputs and outputs as the fp32 graph; every backbone conv, and no other, reads int8
+    weights; outputs close to the fp32 graph's on the calibration drive."""
+    import onnx
+
+    from workbench.model.quantize import backbone_convs
+
+    model, fp32 = graph
+    _, log, path = int8_graph
+    s, ref = _session(path), _session(fp32)
+    assert [i.name for i in s.get_inputs()] == [i.name for i in ref.get_inputs()]
+    assert [o.name for o in s.get_outputs()] == [o.name for o in ref.get_outputs()]
+    g = onnx.load(str(path)).graph
+    quantized = {n.name for n in g.node if n.op_type == "Conv"
+                 and any(x.endswith("_DequantizeLinear_Output") for x in n.input[1:2])}
+    convs = [n.name for n in g.node if n.op_type == "Conv"]
+    wanted = set(backbone_convs(fp32))
+    assert wanted and quantized == wanted, (len(quantized), len(wanted), len(convs))
+    assert len(convs) > len(wanted)  # the encoder, cell and heads stay fp32
+    step = OnnxStep(model, SMALL_GRID, threads=1)
+    from workbench.model.quantize import calibration_feeds
+
+    for feeds in calibration_feeds(step, model, log, 3):
+        a, b = ref.run(None, feeds), s.run(None, feeds)
+        for x, y in zip(a, b):
+            assert np.abs(x - y).max() <= 0.1 * max(1.0, np.abs(x).max())
+
+
+def test_int8_calibration_names_a_log_without_lidar(graph, tmp_path):
+    """A calibration log without LiDAR is an error naming it; nothing is written."""
+    from readers.writer import copy_without_topics
+    from workbench.errors import SourceNotFoundError
+    from workbench.model.quantize import quantize_step
+    from workbench.sim import preset_config, simulate_log
+
+    model, _ = graph
+    drive = simulate_log(preset_config("demo", seed=2, duration_s=0.3), tmp_path / "d.mcap").path
+    bare = copy_without_topics(drive, tmp_path / "no-lidar.mcap", ["/lidar/points"])
+    with pytest.raises(SourceNotFoundError, match="no-lidar.mcap: no LiDAR topic"):
+        quantize_step(model, tmp_path / "int8.onnx", bare)
+    assert not (tmp_path / "int8.onnx").exists()
+
+
+def test_an_onnx_graph_needs_the_onnxruntime_runtime(int8_graph, tmp_path):
+    """`--onnx-graph` with the torch runtime, or a missing file, is refused with the reason."""
+    model, _, path = int8_graph
+    with pytest.raises(ConfigError, match="onnxruntime"):
+        MotionStream(model, grid=SMALL_GRID, onnx_graph=path)
+    from workbench.errors import InputError
+
+    with pytest.raises(InputError, match="no such ONNX graph"):
+        MotionStream(model, grid=SMALL_GRID, runtime="onnxruntime", onnx_graph=tmp_path / "x.onnx")
+    stream = MotionStream(model, grid=SMALL_GRID, runtime="onnxruntime", onnx_graph=path)
+    assert stream._onnx.path == path
+
+
+def test_cli_calibration_needs_int8(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.app(["export", "--calibration", str(tmp_path / "x.mcap")], prog_name="workbench")
+    assert e.value.code == 2
+    assert "--int8" in capsys.readouterr().err
+
+
+def test_cli_annotates_with_the_int8_graph(int8_graph, tmp_path):
+    """`annotate --runtime onnxruntime --onnx-graph FILE` runs the file: every sweep published,
+    grids close to the fp32 graph's."""
+    from workbench.annotate import AnnotateConfig, annotate_log
+    from workbench.methods import Method
+    from workbench.odometry import EgoMotionConfig, PoseMode
+
+    model, log, path = int8_graph
+    weights = save_checkpoint(tmp_path / "small.safetensors", model)
+    cli.app(["annotate", str(log), "-o", str(tmp_path / "cli.motion.mcap"), "--weights",
+             str(weights), "--runtime", "onnxruntime", "--onnx-graph", str(path), "--quiet"],
+            prog_name="workbench", standalone_mode=False)
+    assert (tmp_path / "cli.motion.mcap").is_file()
+    frames = {}
+    for name, graph_file in (("fp32", None), ("int8", path)):
+        got = []
+        config = AnnotateConfig(method=Method.AMDNET, runtime=Runtime.ONNXRUNTIME,
+                                onnx_graph=graph_file,
+                                ego_motion=EgoMotionConfig(mode=PoseMode.LOGGED))
+        annotate_log(log, tmp_path / f"{name}.motion.mcap", config=config, weights=weights,
+                     on_frame=lambda s, f: got.append(f))
+        frames[name] = got
+    assert len(frames["int8"]) == len(frames["fp32"]) >= 3
+    for a, b in zip(frames["fp32"], frames["int8"]):
+        assert np.abs(a.dynamic_prob - b.dynamic_prob).max() < 0.1
+
+
+def test_cli_exports_an_int8_graph_and_refuses_to_replace_it(int8_graph, tmp_path, capsys):
+    """`export WEIGHTS --int8 --calibration LOG` writes the graph; a second run without --force
+    is refused and leaves the file."""
+    model, log, _ = int8_graph
+    weights = save_checkpoint(tmp_path / "small.safetensors", model)
+    out = tmp_path / "q.onnx"
+    args = ["export", str(weights), "--int8", "--calibration", str(log), "--calibration-sweeps",
+            "3", "-o", str(out)]
+    cli.app(args, prog_name="workbench", standalone_mode=False)
+    assert "backbone int8" in capsys.readouterr().out
+    assert _session(out).get_outputs()[0].name == "hidden"
+    before = out.read_bytes()
+    with pytest.raises(OutputExistsError):
+        cli.app(args, prog_name="workbench", standalone_mode=False)
+    assert out.read_bytes() == before

@@ -16,7 +16,7 @@ from typing import Optional
 import typer
 
 from workbench import __version__
-from workbench.errors import ConfigError, WorkbenchError
+from workbench.errors import ConfigError, OutputExistsError, WorkbenchError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode="markdown")
 import_app = typer.Typer(no_args_is_help=True, help="Convert datasets into MCAP logs.\n\n"
@@ -136,6 +136,9 @@ def annotate_cmd(
     end: Optional[float] = typer.Option(None, "--end", help="Seconds after the log start."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     runtime: str = typer.Option("torch", "--runtime", help=_RUNTIME_HELP),
+    onnx_graph: Optional[Path] = typer.Option(
+        None, "--onnx-graph", help="With --runtime onnxruntime: run this graph of the weights' step "
+                                   "(e.g. `workbench export --int8`) instead of their fp32 export."),
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                           help="torch threads (default: all cores but 1-3, e.g. 1 of 2, 6 of 8)."),
@@ -201,7 +204,7 @@ def annotate_cmd(
                             encoding=enc, device=device, compression=choices[compression],
                             torch_threads=threads or default_torch_threads(),
                             method=chosen, ego_motion=EgoMotionConfig(mode=pose_mode),
-                            runtime=_runtime(runtime))
+                            runtime=_runtime(runtime), onnx_graph=onnx_graph)
     with annotate_progress(enabled=not quiet and not json_summary) as progress:
         summary = annotate_log(log, out, config=config, weights=weights, overwrite=force,
                                rrd_path=rrd, progress=progress)
@@ -437,6 +440,13 @@ def export_cmd(
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx, "
                                                                  "or amdnet_rnn.onnx here)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+    int8: bool = typer.Option(False, "--int8", help="The backbone's convolutions in int8, "
+                                                    "calibrated on --calibration (docs/export.md)."),
+    calibration: Optional[Path] = typer.Option(
+        None, "--calibration", help="With --int8: a log whose first sweeps calibrate the "
+                                    "activations (default: a simulated benchmark-preset log)."),
+    calibration_sweeps: int = typer.Option(24, "--calibration-sweeps", min=2,
+                                           help="With --int8: sweeps of the calibration log."),
 ):
     """Export the network's streaming step as one ONNX graph (docs/export.md).
 
@@ -449,10 +459,14 @@ def export_cmd(
     ```
     workbench export --format onnx -o amdnet.onnx
     workbench export runs/a/final.safetensors
+    workbench export --int8 -o amdnet_int8.onnx
+    workbench annotate LOG --runtime onnxruntime --onnx-graph amdnet_int8.onnx
     ```
     """
     if fmt != "onnx":
         raise typer.BadParameter(f"--format must be onnx, got {fmt!r}")
+    if calibration is not None and not int8:
+        raise typer.BadParameter("--calibration calibrates an --int8 export; add --int8")
     from workbench.model import (checkpoint_sha256, default_weights_path, export_onnx,
                                  load_checkpoint)
 
@@ -460,12 +474,37 @@ def export_cmd(
     if out is None:
         out = path.with_suffix(".onnx") if weights is not None else Path(path.stem + ".onnx")
     model, _ = load_checkpoint(path)
+    c = model.config
+    if int8:
+        written = _export_int8(model, out, calibration, calibration_sweeps, force)
+        typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {c.variant.value}, "
+                   f"grid {c.grid.H}x{c.grid.W}, backbone int8)")
+        return
     written = export_onnx(model, out, force=force,
                           metadata={"checkpoint": path.name,
                                     "checkpoint_sha256": checkpoint_sha256(path)})
-    c = model.config
     typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {c.variant.value}, "
                f"grid {c.grid.H}x{c.grid.W})")
+
+
+def _export_int8(model, out: Path, calibration: Optional[Path], sweeps: int, force: bool) -> Path:
+    """`workbench.model.quantize.quantize_step`, calibrated on `calibration` or, without one, on a
+    simulated benchmark-preset log (seed 5: neither a benchmark nor a validation seed)."""
+    import tempfile
+
+    from workbench.model.quantize import quantize_step
+
+    if out.exists() and not force:
+        raise OutputExistsError(f"{out} exists; pass --force to replace it")
+    if calibration is not None:
+        return quantize_step(model, out, calibration, sweeps=sweeps, force=force)
+    from workbench.sim import preset_config, simulate_log
+
+    with tempfile.TemporaryDirectory(prefix="workbench-calibration-") as work:
+        log = Path(work) / "calibration.mcap"
+        seconds = 0.1 * sweeps + 0.3
+        simulate_log(preset_config("benchmark", seed=5, duration_s=seconds), log)
+        return quantize_step(model, out, log, sweeps=sweeps, force=force)
 
 
 @app.command("simulate")
@@ -601,6 +640,9 @@ def batch_cmd(
     encoding: str = typer.Option("foxglove", "--encoding", help="foxglove | ros2 (new channels)."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N (local engine)."),
     runtime: str = typer.Option("torch", "--runtime", help=_RUNTIME_HELP),
+    onnx_graph: Optional[Path] = typer.Option(
+        None, "--onnx-graph", help="With --runtime onnxruntime: run this graph (e.g. `workbench "
+                                   "export --int8`) on every worker; part of each log's job key."),
     job_timeout: Optional[float] = typer.Option(
         None, "--job-timeout", help="Seconds one log may take on a worker before the worker is "
                                     "killed and the log retried, then quarantined (default: none)."),
@@ -637,7 +679,8 @@ def batch_cmd(
         raise typer.BadParameter(f"--engine must be local or ray and --encoding foxglove or "
                                  f"ros2, got {engine!r} and {encoding!r}")
     annotate = AnnotateConfig(lidar_topic=lidar_topic, pose_source=pose_source, encoding=enc,
-                              device=device, runtime=_runtime(runtime))
+                              device=device, runtime=_runtime(runtime),
+                              onnx_graph=None if onnx_graph is None else onnx_graph.resolve())
     config = BatchConfig(out=out, workers=workers, engine=kind, address=address,
                          weights=None if weights is None else str(weights),
                          annotate=annotate, retry_failed=retry_failed, force=force,

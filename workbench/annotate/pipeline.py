@@ -74,6 +74,7 @@ class AnnotateConfig:
     max_gap_ns: int = 300_000_000
     device: str = "cpu"
     runtime: Runtime = Runtime.TORCH  # the network's engine (`workbench.model.runtime`)
+    onnx_graph: Path | None = None  # onnxruntime: run this file (`workbench export --int8`)
     grid: GridConfig | None = None  # None: the model's own grid
     objects: ObjectConfig = ObjectConfig()
     tracker: TrackerConfig = TrackerConfig()
@@ -212,7 +213,7 @@ def annotate_log(
     if method.uses_network:
         grid = config.grid or model.config.grid
         stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns,
-                              runtime=config.runtime)
+                              runtime=config.runtime, onnx_graph=config.onnx_graph)
         adapter = InputAdapter(model.config.point_features)
     else:
         grid = config.grid or GridConfig()
@@ -412,6 +413,8 @@ def _config_json(config: AnnotateConfig) -> dict:
             return v.value
         if hasattr(v, "__dataclass_fields__"):
             return {k: plain(x) for k, x in asdict(v).items()}
+        if isinstance(v, os.PathLike):
+            return os.fspath(v)
         return v
 
     return {k: plain(getattr(config, k)) for k in config.__dataclass_fields__}

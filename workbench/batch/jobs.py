@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import PurePosixPath
 
@@ -47,6 +48,8 @@ def _plain(v):
         return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
     if isinstance(v, (list, tuple)):
         return [_plain(x) for x in v]
+    if isinstance(v, os.PathLike):
+        return os.fspath(v)
     return v
 
 

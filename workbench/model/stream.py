@@ -92,6 +92,12 @@ class MotionStream:
         # ONNXRUNTIME: the step after voxelisation runs as the exported graph (`runtime.py`).
         self.runtime = Runtime(runtime)
         self._onnx = None
+        if onnx_graph is not None:
+            if self.runtime is not Runtime.ONNXRUNTIME:
+                raise ConfigError(f"an ONNX graph ({onnx_graph}) runs with --runtime onnxruntime, "
+                                  f"got {self.runtime.value}")
+            if not Path(onnx_graph).is_file():
+                raise InputError(f"{onnx_graph}: no such ONNX graph")
         if self.runtime is Runtime.ONNXRUNTIME:
             if self.config.variant is not Variant.RNN or self.device.type != "cpu":
                 raise ConfigError(f"--runtime onnxruntime runs the {Variant.RNN.value} variant on "
