@@ -15,7 +15,8 @@ as bench/bench_model.py times them (it includes the two 3x3 convs, timed alone t
 points-to-BEV part is `VFE - 3x3 convs`). Annotate: wall time of the whole
 `workbench annotate examples/demo.mcap` process (start-up, imports and model load included) at
 the CLI's defaults; sweeps/s = sweeps / wall, and sweeps per core-hour from the process's CPU
-time (user + sys, all threads). The graph cache is warmed once before timing. `--cpu-clock`
+time (user + sys, all threads). The graph cache is warmed once before timing. `--int8 FILE` adds
+the int8 graph of `workbench export --int8` (onnxruntime) as a fourth child. `--cpu-clock`
 times the model step in thread CPU time at `--threads 1`, which other jobs do not inflate.
 """
 
@@ -45,7 +46,12 @@ clock = time.thread_time if sys.argv[5] == "cpu" else time.perf_counter
 torch.set_num_threads(threads)
 from workbench.model import MotionStream, load_default_model
 model, _ = load_default_model()
-stream = MotionStream(model) if runtime == "baseline" else MotionStream(model, runtime=runtime)
+if runtime == "baseline":
+    stream = MotionStream(model)
+elif runtime.startswith("int8="):  # the int8 graph of `workbench export --int8`
+    stream = MotionStream(model, runtime="onnxruntime", onnx_graph=runtime[len("int8="):])
+else:
+    stream = MotionStream(model, runtime=runtime)
 sweeps = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in sorted(Path(folder).glob("*.bin"))]
 def pose(t):
     yaw = 0.02 * t
@@ -88,7 +94,10 @@ def _step(tree: Path, runtime: str, args, cache: Path) -> dict:
 def _annotate(tree: Path, runtime: str | None, out: Path, cache: Path) -> tuple[float, float, int]:
     """(wall s, CPU s of the whole process, sweeps)."""
     cmd = [sys.executable, "-m", "workbench.cli", "annotate", str(DEMO), "-o", str(out), "--force", "--json"]
-    cmd += [] if runtime is None else ["--runtime", runtime]
+    if runtime is not None and runtime.startswith("int8="):
+        cmd += ["--runtime", "onnxruntime", "--onnx-graph", runtime[len("int8="):]]
+    elif runtime is not None:
+        cmd += ["--runtime", runtime]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(cmd, cwd=tree, env=_child_env(tree, cache), capture_output=True, text=True,
@@ -111,6 +120,8 @@ def main() -> None:
     ap.add_argument("--annotate-rounds", type=int, default=3)
     ap.add_argument("--skip-model", action="store_true")
     ap.add_argument("--skip-annotate", action="store_true")
+    ap.add_argument("--int8", type=Path, default=None,
+                    help="also an int8 graph (`workbench export --int8 -o FILE`) with onnxruntime")
     ap.add_argument("--cpu-clock", action="store_true",
                     help="model step in the child's thread CPU time (needs --threads 1): a figure that "
                          "other jobs on a shared CPU do not inflate")
@@ -118,6 +129,10 @@ def main() -> None:
     if args.cpu_clock and args.threads != 1:
         ap.error("--cpu-clock needs --threads 1 (the clock sees one thread)")
     base = args.baseline.resolve()
+    engines = {"baseline": "baseline", "torch": "torch", "onnxruntime": "onnxruntime"}
+    if args.int8 is not None:
+        engines["int8"] = f"int8={args.int8.resolve()}"
+    names = list(engines)
     print(f"baseline {base}, current {ROOT}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache"
@@ -125,11 +140,11 @@ def main() -> None:
                         "MotionStream(load_default_model()[0], runtime='onnxruntime')"],
                        cwd=ROOT, env=_child_env(ROOT, cache), check=True, capture_output=True)
         if not args.skip_model:
-            runs = {"baseline": [], "torch": [], "onnxruntime": []}
+            runs = {name: [] for name in names}
             for _ in range(args.rounds):
                 for name in runs:
                     tree = base if name == "baseline" else ROOT
-                    runs[name].append(_step(tree, name, args, cache))
+                    runs[name].append(_step(tree, engines[name], args, cache))
             med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
             ref = med["baseline"]["step"]
             clock = "thread CPU time" if args.cpu_clock else "wall time"
@@ -140,15 +155,15 @@ def main() -> None:
             for n, m in med.items():
                 both = m["voxelise"] + m["vfe"]
                 stages = (f"{m['voxelise']:9.1f} {m['vfe']:7.1f} {m['convs']:10.1f} {both:13.1f} "
-                          f"{both - m['convs']:15.1f}") if n != "onnxruntime" else "  (inside the graph)"
+                          f"{both - m['convs']:15.1f}") if n in ("baseline", "torch") else "  (inside the graph)"
                 print(f"{n:12s} {m['step']:8.1f} {ref / m['step']:6.2f}x {stages}")
         if not args.skip_annotate:
-            walls = {"baseline": [], "torch": [], "onnxruntime": []}
+            walls = {name: [] for name in names}
             cpus = {k: [] for k in walls}
             sweeps = 0
             for _ in range(args.annotate_rounds):
                 for name in walls:
-                    tree, runtime = (base, None) if name == "baseline" else (ROOT, name)
+                    tree, runtime = (base, None) if name == "baseline" else (ROOT, engines[name])
                     wall, cpu, sweeps = _annotate(tree, runtime, Path(tmp) / f"{name}.motion.mcap", cache)
                     walls[name].append(wall)
                     cpus[name].append(cpu)
