@@ -82,11 +82,15 @@ class atomic_path:
         remove_stale_temps(self.final)
         fd, name = tempfile.mkstemp(prefix=f"{_temp_prefix(self.final)}{_owner()}.",
                                     suffix=".tmp", dir=self.final.parent or ".")
-        os.close(fd)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(name, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual mode
-        self.tmp = Path(name)
+        try:  # until `with` holds it, nothing else would remove the file (a SIGTERM lands here too)
+            os.close(fd)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(name, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual mode
+            self.tmp = Path(name)
+        except BaseException:
+            Path(name).unlink(missing_ok=True)
+            raise
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -74,3 +74,16 @@ def test_a_failed_body_leaves_nothing(tmp_path):
             raise RuntimeError("boom")
     assert not out.exists()
     assert _leftovers(tmp_path) == []
+
+
+def test_an_interrupt_while_the_temp_file_is_set_up_leaves_nothing(tmp_path, monkeypatch):
+    """Ctrl-C (or SIGTERM, which takes its path) between creating the temp file and entering the
+    `with` block removes the file: nothing else would."""
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "chmod", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_path(tmp_path / "out.mcap"):
+            pass
+    assert os.listdir(tmp_path) == []
