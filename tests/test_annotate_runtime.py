@@ -61,8 +61,13 @@ def test_cli_refuses_an_unknown_runtime(tmp_path, capsys):
 
 
 def test_an_onnx_graph_is_part_of_a_batch_jobs_key(tmp_path):
-    """Another graph (an int8 copy) computes other outputs: a batch resumed with it redoes the logs."""
+    """Another graph (an int8 copy) computes other outputs: a batch resumed with it redoes the
+    logs. With its digest the key holds the graph's bytes, not its path."""
     config = dataclasses.replace(AnnotateConfig(), runtime=Runtime.ONNXRUNTIME)
     other = dataclasses.replace(config, onnx_graph=tmp_path / "int8.onnx")
+    moved = dataclasses.replace(config, onnx_graph=tmp_path / "moved" / "int8.onnx")
     assert config_json(config) != config_json(other)
     assert str(tmp_path / "int8.onnx") in config_json(other)
+    assert config_json(other, "a" * 64) == config_json(moved, "a" * 64)
+    assert config_json(other, "a" * 64) != config_json(other, "b" * 64)
+    assert "tmp" not in config_json(other, "a" * 64)

@@ -324,3 +324,39 @@ def test_cli_exports_an_int8_graph_and_refuses_to_replace_it(int8_graph, tmp_pat
     with pytest.raises(OutputExistsError):
         cli.app(args, prog_name="workbench", standalone_mode=False)
     assert out.read_bytes() == before
+
+
+def test_a_batch_keys_its_onnx_graph_by_content(int8_graph, graph, tmp_path):
+    """`batch --onnx-graph FILE`: a graph exported again to the same path redoes the logs, the
+    same graph under another path does not, and a missing graph fails before any work."""
+    import shutil
+
+    from workbench.annotate import AnnotateConfig
+    from workbench.batch import BatchConfig, run_batch
+    from workbench.errors import InputError
+    from tests._batch import by_name, make_logs, quiet
+
+    model, _, int8_path = int8_graph
+    weights = str(save_checkpoint(tmp_path / "small.safetensors", model))
+    make_logs(tmp_path / "logs", 1)
+    g = tmp_path / "g.onnx"
+    shutil.copyfile(graph[1], g)
+
+    def batch(path):
+        annotate = AnnotateConfig(runtime=Runtime.ONNXRUNTIME, onnx_graph=path)
+        cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=weights, annotate=annotate)
+        return quiet(run_batch, [str(tmp_path / "logs")], cfg)
+
+    first = batch(g)
+    assert first.ran == 1 and by_name(first)["drive0.mcap"]["status"] == "done"
+    shutil.copyfile(int8_path, g)  # exported again: other bytes at the same path
+    second = batch(g)
+    assert second.ran == 1
+    assert by_name(second)["drive0.mcap"]["key"] != by_name(first)["drive0.mcap"]["key"]
+    moved = tmp_path / "elsewhere.onnx"
+    g.rename(moved)
+    third = batch(moved)
+    assert third.ran == 0 and third.actions == {"skip-done": 1}
+    with pytest.raises(InputError, match="no such ONNX graph"):
+        batch(g)
+    assert len(list((tmp_path / "out").glob("*.motion.mcap"))) == 2

@@ -34,7 +34,8 @@ from typing import Callable, Sequence
 from workbench.annotate import AnnotateConfig
 from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status
 from workbench.batch.ledger import Ledger, LEDGER_NAME
-from workbench.batch.plan import Action, PlannedJob, PlanStream, resolve_weights
+from workbench.batch.plan import (Action, PlannedJob, PlanStream, resolve_graph,
+                                  resolve_weights)
 from workbench.batch.sources import is_s3, resolve_sources
 from workbench.batch.spool import Spool
 from workbench.batch.store import default_state_dir, open_store
@@ -167,6 +168,7 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
     state = Path(config.state_dir) if config.state_dir else default_state_dir(config.out)
     refs = resolve_sources(list(srcs), exclude=config.out)
     weights, ckpt_sha = resolve_weights(config.weights)
+    graph_sha = resolve_graph(config.annotate)
     store = open_store(config.out, create=not config.dry_run)  # a dry run writes nothing
     if config.dry_run:
         ledger = (Ledger(state, lock=False, create=False)
@@ -181,7 +183,7 @@ def run_batch(srcs: Sequence[str], config: BatchConfig,
                             checkpoint_sha256=ckpt_sha, config=config.annotate,
                             force=config.force, retry_failed=config.retry_failed,
                             write=not config.dry_run, threads=config.digest_threads,
-                            spool=_spool(config, state, refs))
+                            spool=_spool(config, state, refs), graph_sha256=graph_sha)
         report = BatchReport(out=store.uri_root, engine=config.engine.value,
                              workers=config.workers or 0, dry_run=config.dry_run,
                              started_at=t0, total=len(refs))

@@ -3,6 +3,8 @@
 The job key is sha256 over (input sha256, checkpoint sha256, annotate config JSON, tool
 version), so the same log under the same model and config always maps to the same output
 name, and any change of those gives a new one (the old output is not taken for the new job).
+An `--onnx-graph` file enters the config JSON by its sha256, not its path: a graph exported
+again to the same path gives new jobs, the same graph moved elsewhere does not.
 """
 
 from __future__ import annotations
@@ -53,16 +55,20 @@ def _plain(v):
     return v
 
 
-def config_json(config: AnnotateConfig) -> str:
-    """Canonical JSON of the config fields that change the output (sorted keys, no device)."""
+def config_json(config: AnnotateConfig, graph_sha256: str = "") -> str:
+    """Canonical JSON of the config fields that change the output (sorted keys, no device);
+    `graph_sha256`, the digest of `config.onnx_graph`, stands for its path."""
     d = {k: v for k, v in _plain(config).items() if k not in _NOT_IN_KEY}
+    if d.get("onnx_graph") is not None and graph_sha256:
+        d["onnx_graph"] = f"sha256:{graph_sha256}"
     return json.dumps(d, sort_keys=True, separators=(",", ":"))
 
 
 def job_key(input_sha256: str, checkpoint_sha256: str, config: AnnotateConfig,
-            tool_version: str) -> str:
+            tool_version: str, graph_sha256: str = "") -> str:
     h = hashlib.sha256()
-    for part in (input_sha256, checkpoint_sha256, config_json(config), tool_version):
+    for part in (input_sha256, checkpoint_sha256, config_json(config, graph_sha256),
+                 tool_version):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()
@@ -97,6 +103,7 @@ class Job:
     # The planner's download of an S3 input, for a worker on the driver's host (spool.py): the
     # bytes that were hashed. "" where the worker reads the input itself.
     input_spool: str = ""
+    graph_sha256: str = ""  # of config.onnx_graph, when set: the worker checks it is unchanged
 
 
 @dataclass

@@ -29,9 +29,11 @@ from workbench.batch.jobs import Job, Status, job_key, output_name, sidecar_name
 from workbench.batch.ledger import Ledger
 from workbench.batch.sources import LogRef, is_s3, sha256_of
 from workbench.batch.spool import Spool
-from workbench.batch.store import OutputStore
+from workbench.batch.store import OutputStore, file_sha256
+from workbench.errors import InputError
 
-__all__ = ["Action", "PlannedJob", "PlanStream", "Unreadable", "plan_jobs", "resolve_weights"]
+__all__ = ["Action", "PlannedJob", "PlanStream", "Unreadable", "plan_jobs", "resolve_graph",
+           "resolve_weights"]
 
 
 class Action(str, enum.Enum):
@@ -64,6 +66,17 @@ def resolve_weights(weights: str | Path | None) -> tuple[str, str]:
     return str(path.resolve()), checkpoint_sha256(path)
 
 
+def resolve_graph(config: AnnotateConfig) -> str:
+    """The sha256 of `config.onnx_graph` ("" without one): a missing file fails the batch up
+    front, not every worker."""
+    if config.onnx_graph is None:
+        return ""
+    path = Path(config.onnx_graph)
+    if not path.is_file():
+        raise InputError(f"{path}: no such ONNX graph (--onnx-graph)")
+    return file_sha256(path)
+
+
 @dataclass(frozen=True)
 class Unreadable:
     """An input whose bytes could not be read to hash it (gone, no permission, S3 error): it
@@ -94,6 +107,7 @@ class PlanStream:
     write: bool = True
     threads: int = 4
     spool: Spool | None = None  # keeps the S3 inputs hashed here for the workers (spool.py)
+    graph_sha256: str = ""  # of config.onnx_graph (`resolve_graph`)
     duplicates: int = 0  # inputs with the bytes of an earlier one: no job of their own
     unreadable: list[Unreadable] = field(default_factory=list)
 
@@ -197,7 +211,7 @@ class PlanStream:
             self.close()
 
     def _plan(self, r: LogRef, sha: str, spooled: str = "") -> PlannedJob | None:
-        key = job_key(sha, self.checkpoint_sha256, self.config, __version__)
+        key = job_key(sha, self.checkpoint_sha256, self.config, __version__, self.graph_sha256)
         if key in self._seen:  # the same bytes under another name: one output serves both
             self.duplicates += 1
             return None
@@ -206,7 +220,8 @@ class PlanStream:
         job = Job(key=key, input_uri=r.uri, input_sha256=sha, input_stamp=r.stamp,
                   output_name=name, out_uri=self.store.uri_root, weights=self.weights,
                   checkpoint_sha256=self.checkpoint_sha256, config=self.config,
-                  tool_version=__version__, input_spool=spooled)
+                  tool_version=__version__, input_spool=spooled,
+                  graph_sha256=self.graph_sha256)
         row = self.ledger.get(key) if self.ledger is not None else None
         previous = row["status"] if row is not None else ""
         return PlannedJob(job, _decide(job, row, self.store, self._listing, self.ledger,

@@ -168,6 +168,10 @@ def _run(job: Job) -> JobOutcome:
         raise CheckpointError(f"{job.weights} changed since the batch was planned "
                               f"(sha256 {_STATE['checkpoint_sha256'][:12]}, planned "
                               f"{job.checkpoint_sha256[:12]})")
+    graph = job.config.onnx_graph
+    if job.graph_sha256 and (not os.path.isfile(graph) or file_sha256(graph) != job.graph_sha256):
+        raise CheckpointError(f"{graph} changed since the batch was planned (planned sha256 "
+                              f"{job.graph_sha256[:12]}); run the batch again to plan it afresh")
     staging = staging_dir(job.out_uri)
     if not is_s3(job.input_uri) and stamp_of(job.input_uri) != job.input_stamp:
         raise InputChangedError(f"{job.input_uri} changed since the batch was planned; "
