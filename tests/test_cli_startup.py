@@ -49,3 +49,14 @@ def test_info_imports_no_heavy_library():
     """`workbench info LOG` reads the log without torch, scikit-learn, scipy or ONNX."""
     assert DEMO.exists()
     assert _imported("info", str(DEMO)) == []
+
+
+def test_the_rigid_method_annotates_without_torch(tmp_path):
+    """`annotate --method rigid` runs no network: the whole run imports no torch (nor ONNX), and
+    the output is written."""
+    out = tmp_path / "demo.motion.mcap"
+    got = _imported("annotate", str(DEMO), "-o", str(out), "--method", "rigid", "--end", "1.5",
+                    "--quiet")
+    assert out.is_file()
+    assert "torch" not in got and "onnxruntime" not in got
+    assert "scipy" in got  # it did run the check

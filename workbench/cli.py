@@ -62,7 +62,7 @@ _RUNTIME_HELP = ("The network's engine: torch, or onnxruntime (the exported grap
 
 
 def _runtime(value: str):
-    from workbench.model.runtime import Runtime
+    from workbench.model.config import Runtime
 
     try:
         return Runtime(value)

@@ -16,8 +16,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch is imported by the functions that take tensors: the numpy users
+    import torch  # of the grid (the rigid method, outputs, objects) do not pay for it
 
 __all__ = [
     "ALIGN_CORNERS",
@@ -91,6 +95,8 @@ def metric_to_cell(grid: GridConfig, xy: np.ndarray) -> np.ndarray:
 
 def point_cells(grid: GridConfig, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, 3) points -> ((N, 3) int64 (k, i, j) voxel indices, (N,) bool inside the grid)."""
+    import torch
+
     k = torch.floor((xyz[:, 2] - grid.z_min_m) / grid.z_cell_m).long()
     i = torch.floor((xyz[:, 1] - grid.y_min_m) / grid.cell_m).long()
     j = torch.floor((xyz[:, 0] - grid.x_min_m) / grid.cell_m).long()
@@ -118,6 +124,8 @@ def cell_centers(grid: GridConfig) -> np.ndarray:
 
 def voxel_centers(grid: GridConfig, kij: torch.Tensor) -> torch.Tensor:
     """(M, 3) int (k, i, j) -> (M, 3) float metric (x, y, z) voxel centres."""
+    import torch
+
     x = grid.x_min_m + (kij[:, 2].float() + 0.5) * grid.cell_m
     y = grid.y_min_m + (kij[:, 1].float() + 0.5) * grid.cell_m
     z = grid.z_min_m + (kij[:, 0].float() + 0.5) * grid.z_cell_m
@@ -137,6 +145,8 @@ def warp_theta(grid: GridConfig, curr_from_prev_: torch.Tensor) -> torch.Tensor:
     where N maps metric (x, y) to (u, v). Only the yaw and the planar shift of the transform are
     used (a BEV warp cannot represent roll, pitch or dz). Output dtype follows the input.
     """
+    import torch
+
     m = curr_from_prev_
     assert m.ndim == 3 and m.shape[1:] == (4, 4), m.shape
     yaw = torch.atan2(m[:, 1, 0], m[:, 0, 0])

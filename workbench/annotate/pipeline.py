@@ -41,7 +41,7 @@ from workbench.frame import MotionFrame
 from workbench.grid import GridConfig
 from workbench.inputs import InputAdapter
 from workbench.methods import Method, MotionCheck, StaticStream, published_tracker
-from workbench.model.runtime import Runtime
+from workbench.model.config import Runtime
 from workbench.objects import ObjectConfig
 from workbench.odometry import EgoMotion, EgoMotionConfig, PoseMode
 from workbench.methods.rigid import RigidConfig
@@ -173,8 +173,6 @@ def annotate_log(
     can. A damaged input is no error: it is annotated as far as it can be read, and
     `summary.health_ok` is False.
     """
-    from workbench.model import MotionStream, Variant
-
     t_start = time.perf_counter()
     input_path = Path(input_path)
     output_path = Path(output_path) if output_path is not None else default_output_path(input_path)
@@ -185,7 +183,8 @@ def annotate_log(
     if (config.start_s is not None and config.end_s is not None
             and config.end_s <= config.start_s):
         raise ConfigError(f"--end ({config.end_s} s) must be after --start ({config.start_s} s)")
-    threads = _TorchThreads(config.torch_threads)
+    # `rigid` runs no network: no torch to set (nor to import).
+    threads = _TorchThreads(config.torch_threads if Method(config.method).uses_network else None)
     placement = ThreadPlacement(config.torch_threads if config.pipelined else None)
     # Not a log, missing: fail before loading the model. A bag becomes a temporary MCAP beside
     # the output (`readers.bags`), removed by `source.close()` below or when `source` is dropped.
@@ -202,7 +201,9 @@ def annotate_log(
     _check_window(config, source)
 
     method = Method(config.method)
-    if method.uses_network:
+    if method.uses_network:  # `rigid` runs without torch
+        from workbench.model import MotionStream, Variant
+
         model, weights_path, sha = _load_model(weights, config.device, model)
     if method.uses_network and config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
         warnings.warn(f"--no-ego-motion with a {model.config.variant.value} model: every sweep "
@@ -378,16 +379,16 @@ class _TorchThreads:
         self.n, self._before = n, None
 
     def __enter__(self) -> None:
-        import torch
-
         if self.n is not None:
+            import torch
+
             self._before = torch.get_num_threads()
             torch.set_num_threads(self.n)
 
     def __exit__(self, *exc) -> None:
-        import torch
-
         if self._before is not None:
+            import torch
+
             torch.set_num_threads(self._before)
 
 

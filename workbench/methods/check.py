@@ -73,7 +73,7 @@ class StaticStream:
 
     def step(self, points, world_from_sensor, t_ns: int):
         """A `workbench.model.stream.StepResult` of all-zero grids for the sweep at `t_ns`."""
-        from workbench.model.stream import StepResult, reset_reason
+        from workbench.model.step import StepResult, reset_reason
 
         t_ns = int(t_ns)
         reason = reset_reason(world_from_sensor, t_ns, self._last_t, self.max_gap_ns)

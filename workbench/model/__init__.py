@@ -3,22 +3,27 @@
 Knows tensors and the grid (`workbench.grid`); nothing of MCAP, rerun or the CLI.
 """
 
-from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
-from workbench.model.checkpoint import (
-    average_checkpoints,
-    checkpoint_sha256,
-    default_weights_path,
-    load_checkpoint,
-    load_default_model,
-    load_extra_tensors,
-    save_checkpoint,
-)
-from workbench.model.config import ModelConfig, Variant
-from workbench.model.egomotion import warp
-from workbench.model.export import export_onnx
-from workbench.model.runtime import Runtime
-from workbench.model.stream import MotionStream, ResetReason, StepResult
-from workbench.model.voxelize import Voxels, voxelize
+from typing import TYPE_CHECKING
+
+from workbench import lazy_exports
+
+if TYPE_CHECKING:
+    from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
+    from workbench.model.checkpoint import (
+        average_checkpoints,
+        checkpoint_sha256,
+        default_weights_path,
+        load_checkpoint,
+        load_default_model,
+        load_extra_tensors,
+        save_checkpoint,
+    )
+    from workbench.model.config import ModelConfig, Runtime, Variant
+    from workbench.model.egomotion import warp
+    from workbench.model.export import export_onnx
+    from workbench.model.step import ResetReason, StepResult
+    from workbench.model.stream import MotionStream
+    from workbench.model.voxelize import Voxels, voxelize
 
 __all__ = [
     "AMDNet",
@@ -42,3 +47,16 @@ __all__ = [
     "voxelize",
     "warp",
 ]
+__getattr__ = lazy_exports(__name__, {
+    **dict.fromkeys(["AMDNet", "AMDNetOutput", "transform_points"], "amdnet"),
+    **dict.fromkeys(["average_checkpoints", "checkpoint_sha256", "default_weights_path",
+                     "load_checkpoint", "load_default_model", "load_extra_tensors",
+                     "save_checkpoint"], "checkpoint"),
+    **dict.fromkeys(["ModelConfig", "Variant"], "config"),
+    "warp": "egomotion",
+    "export_onnx": "export",
+    "Runtime": "config",
+    "MotionStream": "stream",
+    **dict.fromkeys(["ResetReason", "StepResult"], "step"),
+    **dict.fromkeys(["Voxels", "voxelize"], "voxelize"),
+})

@@ -8,7 +8,15 @@ from dataclasses import asdict, dataclass, field, fields
 from workbench.errors import ConfigError
 from workbench.grid import GridConfig
 
-__all__ = ["Variant", "ModelConfig"]
+__all__ = ["Variant", "ModelConfig", "Runtime"]
+
+
+class Runtime(str, enum.Enum):
+    """What runs the network's step: torch, or its exported graph on ONNX Runtime
+    (`workbench.model.runtime`)."""
+
+    TORCH = "torch"
+    ONNXRUNTIME = "onnxruntime"
 
 
 class Variant(enum.Enum):

@@ -7,7 +7,6 @@ the config, the grid and the exporter's versions, so a later run only loads it.
 
 from __future__ import annotations
 
-import enum
 import hashlib
 import json
 import os
@@ -19,6 +18,7 @@ import torch
 
 from workbench.errors import ConfigError
 from workbench.grid import GridConfig
+from workbench.model.config import Runtime
 from workbench.model.amdnet import AMDNet, AMDNetOutput
 from workbench.model.export import INPUT_NAMES, onnx_bytes, step_inputs
 from workbench.model.voxelize import Voxels
@@ -29,11 +29,6 @@ EXTRA_HINT = "pip install 'motion-workbench[onnx]'"
 _FORMAT = "streaming-step/1"  # bump when the graph's inputs, outputs or contents change
 _LOCK = threading.Lock()
 _SESSIONS: dict[tuple[str, int], object] = {}  # (graph key, threads) -> session, per process
-
-
-class Runtime(str, enum.Enum):
-    TORCH = "torch"
-    ONNXRUNTIME = "onnxruntime"
 
 
 def require_onnxruntime():
