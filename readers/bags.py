@@ -37,7 +37,7 @@ from pathlib import Path
 import zstandard
 
 from readers.mcap_io import McapSource
-from readers.writer import Compression, LogWriter
+from readers.writer import Compression, LogWriter, owned_temp
 from workbench.errors import CorruptLogError, DeterministicError, NotMcapError
 
 __all__ = ["BagKind", "ConvertedSource", "convert_bag", "input_kind", "open_source"]
@@ -107,13 +107,14 @@ class ConvertedSource(McapSource):
     """A bag converted into a temporary MCAP, read as one. `input_path` is the bag, `path` the
     temporary MCAP; `close()` removes it (so do garbage collection and interpreter exit).
     `temp_dir`: where it is written; the system's temp folder when None or not a writable
-    folder."""
+    folder. The file is `.<bag name>.mcap.<host>-<pid>.<random>.tmp`."""
 
     def __init__(self, bag: Path, kind: BagKind, *, temp_dir=None) -> None:
         if temp_dir is not None and not (os.path.isdir(temp_dir) and os.access(temp_dir, os.W_OK)):
             temp_dir = None
-        fd, name = tempfile.mkstemp(prefix=f".{bag.name}.", suffix=".mcap.tmp", dir=temp_dir)
-        os.close(fd)
+        # Named for its owner (`readers.writer.owned_temp`): the copy a killed run left behind
+        # (SIGKILL, OOM) is removed by the next conversion of the same bag into this folder.
+        name = owned_temp(Path(temp_dir or tempfile.gettempdir()) / f"{bag.name}.mcap")
         self._remove = weakref.finalize(self, _unlink, name)
         try:
             self.converted = convert_bag(bag, name, kind)

@@ -34,7 +34,8 @@ from readers._mcap_write import CODECS, ChunkedMcapWriter, nbytes
 from readers.ros2_msgdefs import msgdef
 from workbench.errors import ConfigError, OutputExistsError, OutputWriteError, WorkbenchError
 
-__all__ = ["Compression", "LogWriter", "atomic_path", "copy_without_topics", "remove_stale_temps"]
+__all__ = ["Compression", "LogWriter", "atomic_path", "copy_without_topics", "owned_temp",
+           "remove_stale_temps"]
 
 _WRITEBACK_BYTES = 32 * 1024 * 1024
 
@@ -79,11 +80,8 @@ class atomic_path:
         self.tmp: Path | None = None
 
     def __enter__(self) -> Path:
-        remove_stale_temps(self.final)
-        fd, name = tempfile.mkstemp(prefix=f"{_temp_prefix(self.final)}{_owner()}.",
-                                    suffix=".tmp", dir=self.final.parent or ".")
+        name = owned_temp(self.final)
         try:  # until `with` holds it, nothing else would remove the file (a SIGTERM lands here too)
-            os.close(fd)
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(name, 0o666 & ~umask)  # mkstemp makes 0600; outputs get the usual mode
@@ -130,6 +128,17 @@ class atomic_path:
             os.replace(self.tmp, self.final)
             return
         self.tmp.unlink()
+
+
+def owned_temp(final: str | os.PathLike) -> str:
+    """A new empty file beside `final`, named for its owner as `atomic_path`'s temp files are,
+    once the stale ones of `final` (`remove_stale_temps`) are gone. Mode 0600."""
+    final = Path(final)
+    remove_stale_temps(final)
+    fd, name = tempfile.mkstemp(prefix=f"{_temp_prefix(final)}{_owner()}.", suffix=".tmp",
+                                dir=final.parent if str(final.parent) else ".")
+    os.close(fd)
+    return name
 
 
 def _owner() -> str:

@@ -16,7 +16,7 @@ from readers.ros2_encode import pointcloud2
 from readers.transforms import from_xyz_yaw, to_quat_xyzw
 
 __all__ = ["FORMATS", "POSE_KINDS", "ROS1", "ROS2", "T0", "PERIOD_NS", "cloud_message",
-           "ros1_payload", "write_log"]
+           "ros1_payload", "split_bag", "write_log"]
 
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
 # rosbags' Noetic store has no tf2_msgs: TFMessage is one line of tf2_msgs/msg/TFMessage.msg
@@ -164,3 +164,32 @@ def write_log(folder: Path, fmt: str, *, pose_kind: str = "tf", cloud: np.ndarra
         (bag / "metadata.yaml").unlink()
         return bag / "drive.db3", truth
     return bag, truth
+
+
+def split_bag(bag: Path, at_ns: int) -> list[Path]:
+    """Split a one-file rosbag2 sqlite3 folder in two at `at_ns`, as `ros2 bag record
+    --max-bag-size` leaves a long recording: `<name>_0.db3` holds the messages before it,
+    `<name>_1.db3` the rest, and metadata.yaml lists both."""
+    import shutil
+    import sqlite3
+
+    from ruamel.yaml import YAML  # rosbags' own YAML library
+
+    (single,) = bag.glob("*.db3")
+    parts = [bag / f"{bag.name}_{i}.db3" for i in range(2)]
+    for i, part in enumerate(parts):
+        shutil.copyfile(single, part)
+        with sqlite3.connect(part) as db:
+            db.execute("DELETE FROM messages WHERE timestamp " + (">= ?" if i == 0 else "< ?"),
+                       (at_ns,))
+        db.close()
+    single.unlink()
+    meta_path = bag / "metadata.yaml"
+    yaml = YAML(typ="safe")
+    meta = yaml.load(meta_path.read_text())
+    info = meta["rosbag2_bagfile_information"]
+    info["relative_file_paths"] = [p.name for p in parts]
+    info["files"] = [dict(info["files"][0], path=p.name) for p in parts]
+    with open(meta_path, "w") as f:
+        yaml.dump(meta, f)
+    return parts

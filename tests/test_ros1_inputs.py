@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from readers import open_log
 from readers.bags import open_source
-from tests._bags import FORMATS, POSE_KINDS, write_log
+from tests._bags import FORMATS, PERIOD_NS, POSE_KINDS, T0, split_bag, write_log
 from tests._readers import ring_cloud
 from tests.model_helpers import small_model
 from workbench import cli
@@ -202,6 +202,41 @@ def test_converted_source_removes_its_temporary_mcap(tmp_path):
     assert list(temp.iterdir()) == []
 
 
+def test_a_killed_conversions_temporary_mcap_goes_with_the_next_run(tmp_path):
+    """SIGKILL while a bag is open leaves its temporary MCAP; the next conversion of that bag
+    into the folder removes it. A live run's copy is left alone."""
+    import signal
+    import subprocess
+
+    path, _ = write_log(tmp_path, "rosbag2-sqlite3", cloud=_cloud(), n_sweeps=2)
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    code = ("import sys, time\n"
+            "from readers.bags import open_source\n"
+            f"s = open_source({str(path)!r}, temp_dir={str(temp)!r})\n"
+            "print('open', flush=True)\n"
+            "time.sleep(60)\n")
+    root = Path(__file__).resolve().parents[1]
+    runs = [subprocess.Popen([sys.executable, "-c", code], cwd=root, stdout=subprocess.PIPE,
+                             text=True) for _ in range(2)]
+    try:
+        for run in runs:
+            assert run.stdout.readline().strip() == "open"
+        left = sorted(temp.iterdir())
+        assert len(left) == 2
+        runs[0].send_signal(signal.SIGKILL)
+        runs[0].wait(timeout=30)
+        with open_source(path, temp_dir=temp) as source:
+            assert source.message_count > 0
+            assert len(list(temp.iterdir())) == 2  # the live run's copy and this one
+        (kept,) = temp.iterdir()
+        assert f"-{runs[1].pid}." in kept.name
+    finally:
+        for run in runs:
+            run.kill()
+            run.wait(timeout=30)
+
+
 def test_batch_finds_bags_in_a_folder(tmp_path):
     """A batch folder source lists its MCAP logs, ROS 1 bags and rosbag2 .db3 files."""
     write_log(tmp_path, "ros1-bag", cloud=_cloud(), n_sweeps=1)
@@ -211,3 +246,38 @@ def test_batch_finds_bags_in_a_folder(tmp_path):
     write_log(tmp_path / "m", "ros1-mcap", cloud=_cloud(), n_sweeps=1)
     found = [Path(r.uri).relative_to(tmp_path).as_posix() for r in resolve_sources([tmp_path])]
     assert sorted(found) == ["drive.bag", "m/drive.mcap", "r2/drive/drive.db3"]
+
+
+def test_a_split_rosbag2_folder_is_one_batch_log(tmp_path, weights):
+    """A rosbag2 recording split into two .db3 files is one log of a batch: listed once by its
+    folder, annotated whole (every sweep of both files, every message copied), its output
+    named by the folder; a re-run does nothing, and a changed file redoes it."""
+    from workbench.batch import BatchConfig, run_batch
+
+    (tmp_path / "drives").mkdir()
+    bag, _ = write_log(tmp_path / "drives", "rosbag2-sqlite3", cloud=_cloud(), n_sweeps=N_SWEEPS)
+    parts = split_bag(bag, T0 + 2 * PERIOD_NS)
+    (tmp_path / "drives" / "one").mkdir()
+    write_log(tmp_path / "drives" / "one", "rosbag2-sqlite3", cloud=_cloud(), n_sweeps=2)
+    found = [Path(r.uri).relative_to(tmp_path).as_posix()
+             for r in resolve_sources([tmp_path / "drives"])]
+    assert found == ["drives/drive", "drives/one/drive/drive.db3"]
+    assert [r.uri for r in resolve_sources([str(tmp_path / "drives" / "*")])] == [str(bag)]
+
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1, weights=str(weights))
+    report = run_batch([str(bag)], cfg)
+    (job,) = report.jobs
+    assert job["status"] == "done" and job["sweeps"] == N_SWEEPS
+    out = Path(job["output"])
+    assert out.name.startswith("drive.") and out.name.endswith(".motion.mcap")
+    with open_source(bag) as source:
+        expected = source.message_count
+    with open(out, "rb") as f:
+        copied = sum(1 for _, ch, _ in make_reader(f).iter_messages()
+                     if not ch.topic.startswith("/motion/"))
+    assert copied == expected
+    assert run_batch([str(bag)], cfg).ran == 0
+    with open(parts[1], "ab") as f:  # other bytes in the second file: another log
+        f.write(b"\0" * 512)
+    again = run_batch([str(bag)], cfg)
+    assert again.ran == 1 and again.jobs[0]["key"] != job["key"]

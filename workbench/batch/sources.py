@@ -1,6 +1,9 @@
 """Batch inputs: files, folders (recursive *.mcap, *.bag, *.db3), globs, URI list files and
 s3:// prefixes (*.mcap). A folder's ROS 1 bags and rosbag2 sqlite3 files are logs of their own
-(`readers.bags`; a rosbag2 folder of one .db3 is read with its metadata.yaml).
+(`readers.bags`; a rosbag2 folder of one .db3 is read with its metadata.yaml). A rosbag2
+folder split into several storage files (`ros2 bag record --max-bag-size`) is one log, named
+by the folder: its digest covers every file's name, size and bytes (`sha256_of`), its stamp
+every file's size and mtime.
 
 A URI is an absolute local path or `s3://bucket/key`. S3 goes through fsspec + s3fs (the
 `fleet` extra), imported only when an s3:// URI shows up; the endpoint and credentials come
@@ -57,8 +60,28 @@ def _s3_stamp(info: dict) -> str:
 
 
 def _local_stamp(path: str) -> str:
+    if os.path.isdir(path):  # a split rosbag2 folder: every file's size and mtime
+        listing = hashlib.sha256()
+        total = 0
+        for name in _bag_files(path):
+            st = os.stat(os.path.join(path, name))
+            total += st.st_size
+            listing.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+        return f"{total}:{listing.hexdigest()[:16]}"
     st = os.stat(path)
     return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def _bag_files(folder: str) -> list[str]:
+    """The regular files of a rosbag2 folder (metadata.yaml and the storage files), sorted."""
+    return sorted(e.name for e in os.scandir(folder) if e.is_file())
+
+
+def _split_bag(folder: str) -> bool:
+    """A rosbag2 folder (metadata.yaml) of more than one storage file: one log of its own."""
+    if not os.path.isfile(os.path.join(folder, "metadata.yaml")):
+        return False
+    return sum(n.endswith((".db3", ".mcap")) for n in _bag_files(folder)) > 1
 
 
 def stamp_of(uri: str) -> str:
@@ -68,7 +91,17 @@ def stamp_of(uri: str) -> str:
 
 
 def sha256_of(uri: str) -> str:
-    """Hex sha256 of the file's bytes, streamed in 8 MiB blocks."""
+    """Hex sha256 of the file's bytes, streamed in 8 MiB blocks. Of a split rosbag2 folder: of
+    each of its files in name order, its name and size, then its bytes."""
+    if not is_s3(uri) and os.path.isdir(uri):
+        h = hashlib.sha256()
+        for name in _bag_files(uri):
+            path = os.path.join(uri, name)
+            h.update(f"{name}\0{os.path.getsize(path)}\0".encode())
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(_BLOCK), b""):
+                    h.update(block)
+        return h.hexdigest()
     opener = s3_filesystem().open if is_s3(uri) else open
     with opener(uri, "rb") as f:
         return _hash_stream(f)
@@ -129,15 +162,23 @@ def _expand_local(src: str, exclude: str | None, origin: str) -> list[LogRef]:
             raise SourceNotFoundError(f"{origin}: the glob {src!r} matches nothing")
         out: list[LogRef] = []
         for h in hits:
-            if os.path.isfile(h) and not _under(os.path.abspath(h), exclude):
-                out.append(LogRef(os.path.abspath(h), _local_stamp(h)))
+            h = os.path.abspath(h)
+            if (os.path.isfile(h) or _split_bag(h)) and not _under(h, exclude):
+                out.append(LogRef(h, _local_stamp(h)))
         return out
     p = os.path.abspath(src)
     if os.path.isdir(p):
-        hits = sorted(h for suffix in LOG_SUFFIXES
-                      for h in _glob.glob(os.path.join(p, "**", "*" + suffix), recursive=True))
-        return [LogRef(h, _local_stamp(h)) for h in hits  # a folder named *.mcap is not a log
-                if os.path.isfile(h) and _visible(h, p) and not _under(h, exclude)]
+        if _split_bag(p):
+            return [LogRef(p, _local_stamp(p))]
+        splits = sorted(os.path.dirname(m) for m in _glob.glob(os.path.join(p, "**", "metadata.yaml"),
+                                                               recursive=True)
+                        if _split_bag(os.path.dirname(m)))
+        hits = sorted([h for suffix in LOG_SUFFIXES
+                       for h in _glob.glob(os.path.join(p, "**", "*" + suffix), recursive=True)
+                       if os.path.isfile(h)  # a folder named *.mcap is not a log
+                       and not any(_under(h, b) for b in splits)] + splits)
+        return [LogRef(h, _local_stamp(h)) for h in hits
+                if _visible(h, p) and not _under(h, exclude)]
     if os.path.isfile(p):
         if p.endswith(LIST_SUFFIXES):
             return _expand_list(p, exclude)
