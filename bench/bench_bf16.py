@@ -25,18 +25,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_model import _pose  # noqa: E402  (the same turning 10 m/s drive; bench/ is on the path)
 from workbench.model import MotionStream, load_default_model  # noqa: E402
 
 KITTI = ROOT.parent / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
-
-
-def _pose(t: int) -> np.ndarray:
-    """A 10 m/s ego turning at 0.2 rad/s, 10 Hz (as bench/bench_speedup.py drives)."""
-    yaw = 0.02 * t
-    m = np.eye(4)
-    m[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    m[:2, 3] = [1.0 * t, 0.05 * t]
-    return m
 
 
 def _steps(model, sweeps, reps: int, bf16: bool):

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench_model import _pose  # the same turning 10 m/s drive (bench/ is on the path)
 from workbench.grid import curr_from_prev
 from workbench.model import MotionStream, load_default_model
 from workbench.model.export import INPUT_NAMES, onnx_bytes, step_inputs
@@ -39,14 +40,6 @@ def _sweeps() -> list[np.ndarray]:
     r, a = rng.uniform(2, 45, 120_000), rng.uniform(-np.pi, np.pi, 120_000)
     return [np.c_[r * np.cos(a), r * np.sin(a), rng.uniform(-2, 1.5, 120_000),
                   rng.uniform(0, 1, 120_000)].astype(np.float32)]
-
-
-def _pose(t: int) -> np.ndarray:
-    yaw = 0.02 * t
-    m = np.eye(4)
-    m[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    m[:2, 3] = [1.0 * t, 0.05 * t]
-    return m
 
 
 def _torch_steps(model, sweeps, reps: int) -> list[float]:
