@@ -588,3 +588,21 @@ def test_worker_warnings_are_one_line_naming_the_log(tmp_path, ckpt):
     assert res.returncode == 0, res.stderr
     assert "warning: drive0.mcap: " in res.stderr
     assert "UserWarning" not in res.stderr and ".py:" not in res.stderr
+
+
+def test_a_ledger_of_an_earlier_version_gets_the_pose_health_column(tmp_path):
+    """A ledger written before pose health was recorded opens with the column added; its rows
+    stay, with no pose health."""
+    import sqlite3
+
+    from workbench.batch.ledger import _SCHEMA, LEDGER_NAME, Ledger, pose_health_of
+
+    old = "\n".join(line for line in _SCHEMA.splitlines() if "pose_health" not in line)
+    with sqlite3.connect(tmp_path / LEDGER_NAME) as db:
+        db.executescript(old)
+        db.execute("INSERT INTO jobs (key, input_uri, input_sha256, output_name, status, "
+                   "created_at) VALUES ('k', '/a.mcap', 's', 'a.k.motion.mcap', 'done', 0)")
+    db.close()
+    with Ledger(tmp_path) as ledger:
+        (row,) = ledger.rows()
+        assert row["input_uri"] == "/a.mcap" and pose_health_of(row) == {}

@@ -69,3 +69,36 @@ def test_kitti_without_any_pose_source_annotates_with_lidar_odometry(kitti, tmp_
     assert summary.pose_health["mode"] == "lidar" and summary.pose_health["registered"] == 5
     assert any("LiDAR odometry" in m for m in caught)
     _check_published(frames)
+
+
+def test_a_batch_names_the_logs_whose_poses_disagree_with_their_scans(kitti, tmp_path, capsys):
+    """`batch`: KITTI's logged poses (~1.1 m/s off the scans) are flagged in the report, in
+    `batch status` and in the sidecar (a rebuilt ledger keeps it); a drive whose poses fit its
+    scans is not."""
+    import shutil
+
+    from tests._batch import by_name, make_logs, quiet, write_checkpoint
+    from workbench.batch import BatchConfig, batch_status, rebuild_ledger, run_batch
+    from workbench.batch.display import print_report, print_status
+
+    logs = tmp_path / "logs"
+    make_logs(logs, 1)
+    shutil.copyfile(kitti, logs / "kitti.mcap")
+    cfg = BatchConfig(out=str(tmp_path / "out"), workers=1,
+                      weights=write_checkpoint(tmp_path))
+    report = quiet(run_batch, [str(logs)], cfg)
+    jobs = by_name(report)
+    assert jobs["kitti.mcap"]["status"] == jobs["drive0.mcap"]["status"] == "done"
+    assert jobs["kitti.mcap"]["pose_health"]["suspect"]
+    assert jobs["kitti.mcap"]["pose_health"]["median_disagreement_mps"] > 0.5
+    assert not jobs["drive0.mcap"]["pose_health"]["suspect"]
+    print_report(report)
+    assert "1 logs have poses that disagree with their scans" in capsys.readouterr().out
+    for rebuilt in (False, True):
+        if rebuilt:
+            shutil.rmtree(tmp_path / "out" / ".batch")
+            assert rebuild_ledger(cfg.out) == 2
+        status = batch_status(cfg.out)
+        assert [p["input"] for p in status.pose_suspect] == [str(logs / "kitti.mcap")]
+        print_status(status)
+        assert "disagree" in capsys.readouterr().out

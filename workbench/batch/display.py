@@ -81,14 +81,19 @@ def print_report(report) -> None:
     table = Table(title=f"batch -> {report.out}")
     names = _short_names(j["input"] for j in report.jobs)
     _input_column(table)
-    for col in ("status", "attempts", "sweeps", "error"):
+    for col in ("status", "attempts", "sweeps", "poses", "error"):
         table.add_column(col)
     for j in report.jobs:
         err = f"{j['error_class']}: {j['error'].strip().splitlines()[-1] if j['error'] else ''}" \
             if j["error_class"] else ""
         table.add_row(names[j["input"]], f"[{_STYLE.get(j['status'], '')}]{j['status']}[/]",
-                      str(j["attempts"]), str(j["sweeps"]), err[:120])
+                      str(j["attempts"]), str(j["sweeps"]), pose_cell(j.get("pose_health")),
+                      err[:120])
     console.print(table)
+    suspect = sum(bool((j.get("pose_health") or {}).get("suspect")) for j in report.jobs)
+    if suspect:
+        console.print(f"[yellow]{suspect} logs have poses that disagree with their scans[/] "
+                      f"(poses: the median of logged against registered motion)")
     counts = ", ".join(f"{k}: {v}" for k, v in sorted(report.counts.items()))
     skipped = report.actions.get("skip-done", 0) + report.actions.get("adopt-done", 0)
     console.print(f"{report.total} logs ({counts}); {skipped} already done; {report.ran} "
@@ -98,6 +103,22 @@ def print_report(report) -> None:
     _print_unreadable(console, report)
     if report.report_path:
         console.print(f"report: {report.report_path}")
+
+
+def pose_cell(health: dict | None) -> str:
+    """A log's pose health in a table cell: the median disagreement of its logged and
+    registered ego motion (yellow above the warning), or how its ego motion was had."""
+    if not health:
+        return ""
+    m = health.get("median_disagreement_mps")
+    if m is None:
+        text = {"lidar": "lidar odometry", "logged": "logged"}.get(health.get("mode"), "")
+    else:
+        text = f"{m:.2f} m/s"
+        if health.get("suspect"):
+            text = f"[yellow]{text}: disagree[/]"
+    fallbacks = sum((health.get("fallbacks") or {}).values())
+    return text + (f", {fallbacks} fallbacks" if fallbacks else "")
 
 
 def _print_unreadable(console: Console, report) -> None:
@@ -134,3 +155,12 @@ def print_status(status) -> None:
             probs.add_row(names[p["input"]], p["status"], str(p["attempts"]),
                           f"{p['error_class']}: {' '.join(p['error'])}"[:120])
         console.print(probs)
+    if status.pose_suspect:
+        poses = Table(title="done, with poses that disagree with their scans (logged against "
+                            "registered ego motion, median)")
+        names = _short_names(p["input"] for p in status.pose_suspect)
+        _input_column(poses)
+        poses.add_column("poses")
+        for p in status.pose_suspect:
+            poses.add_row(names[p["input"]], pose_cell(p["pose_health"]))
+        console.print(poses)

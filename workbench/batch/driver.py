@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 
 from workbench.annotate import AnnotateConfig
 from workbench.batch.jobs import ErrorKind, Job, JobOutcome, Status
-from workbench.batch.ledger import Ledger, LEDGER_NAME
+from workbench.batch.ledger import LEDGER_NAME, Ledger, pose_health_of
 from workbench.batch.plan import (Action, PlannedJob, PlanStream, resolve_graph,
                                   resolve_weights)
 from workbench.batch.sources import is_s3, resolve_sources
@@ -236,7 +236,8 @@ def _job_rows(ledger: Ledger, keys: list[str]) -> list[dict]:
                      "error_kind": r["error_kind"], "error_class": r["error_class"],
                      "error": r["error_message"], "output": r["output_uri"],
                      "output_sha256": r["output_sha256"], "sweeps": r["sweeps"],
-                     "seconds": r["seconds"], "host": r["host"]})
+                     "seconds": r["seconds"], "host": r["host"],
+                     "pose_health": pose_health_of(r)})
     return rows
 
 

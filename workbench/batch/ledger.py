@@ -12,6 +12,7 @@ inputs.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import socket
 import sqlite3
@@ -21,7 +22,7 @@ from pathlib import Path
 from workbench.batch.jobs import Job, JobOutcome, Status
 from workbench.errors import BatchLockedError
 
-__all__ = ["Ledger", "LEDGER_NAME"]
+__all__ = ["Ledger", "LEDGER_NAME", "pose_health_of"]
 
 LEDGER_NAME = "ledger.sqlite"
 
@@ -45,6 +46,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     sweeps INTEGER NOT NULL DEFAULT 0,
     seconds REAL NOT NULL DEFAULT 0,
     host TEXT NOT NULL DEFAULT '',
+    pose_health TEXT NOT NULL DEFAULT '',
     created_at REAL NOT NULL,
     started_at REAL,
     finished_at REAL
@@ -72,6 +74,9 @@ class Ledger:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")  # a done mark survives a power cut too
         self.db.executescript(_SCHEMA)
+        columns = {r["name"] for r in self.db.execute("PRAGMA table_info(jobs)")}
+        if "pose_health" not in columns:  # a ledger of an earlier version
+            self.db.execute("ALTER TABLE jobs ADD COLUMN pose_health TEXT NOT NULL DEFAULT ''")
 
     def _take_lock(self) -> None:
         fd = os.open(self.dir / "lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -137,10 +142,10 @@ class Ledger:
     def mark_done(self, o: JobOutcome) -> None:
         self.db.execute(
             "UPDATE jobs SET status=?, output_uri=?, output_sha256=?, output_stamp=?, sweeps=?, "
-            "seconds=?, host=?, error_kind='', error_class='', error_message='', finished_at=? "
-            "WHERE key=?",
+            "seconds=?, host=?, pose_health=?, error_kind='', error_class='', error_message='', "
+            "finished_at=? WHERE key=?",
             (Status.DONE.value, o.output_uri, o.output_sha256, o.output_stamp, o.sweeps,
-             o.seconds, o.host, time.time(), o.key))
+             o.seconds, o.host, _json(o.summary.get("pose_health")), time.time(), o.key))
 
     def mark_error(self, o: JobOutcome, status: Status, *, crashes: int = 0) -> None:
         self.db.execute(
@@ -160,15 +165,27 @@ class Ledger:
         self.db.execute(
             "INSERT INTO jobs (key, input_uri, input_sha256, output_name, output_uri, "
             "output_sha256, output_stamp, checkpoint_sha256, tool_version, status, attempts, "
-            "sweeps, seconds, host, created_at, finished_at) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1, ?, ?, ?, ?, ?) "
+            "sweeps, seconds, host, pose_health, created_at, finished_at) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1, ?, ?, ?, ?, ?, ?) "
             "ON CONFLICT(key) DO UPDATE SET status=excluded.status, "
             "output_uri=excluded.output_uri, output_sha256=excluded.output_sha256, "
             "output_stamp=excluded.output_stamp, sweeps=excluded.sweeps, "
-            "error_kind='', error_class='', error_message=''",
+            "pose_health=excluded.pose_health, error_kind='', error_class='', error_message=''",
             (sidecar["key"], sidecar["input_uri"], sidecar["input_sha256"],
              sidecar["output_name"], output_uri, sidecar["output_sha256"], output_stamp,
              sidecar.get("checkpoint_sha256", ""), sidecar.get("tool_version", ""),
              Status.DONE.value, int(sidecar.get("sweeps", 0)),
              float(sidecar.get("seconds", 0.0)), sidecar.get("host", ""),
-             time.time(), float(sidecar.get("finished_at", time.time()))))
+             _json(sidecar.get("pose_health")), time.time(),
+             float(sidecar.get("finished_at", time.time()))))
+
+
+def _json(value) -> str:
+    """A dict column's text ("" for none)."""
+    return json.dumps(value, sort_keys=True) if value else ""
+
+
+def pose_health_of(row: sqlite3.Row) -> dict:
+    """The pose health (`workbench.odometry.PoseHealth.to_dict`) a done row recorded, or {}."""
+    text = row["pose_health"]
+    return json.loads(text) if text else {}

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from workbench.batch.jobs import SIDECAR_SUFFIX, Status
-from workbench.batch.ledger import LEDGER_NAME, Ledger
+from workbench.batch.ledger import LEDGER_NAME, Ledger, pose_health_of
 from workbench.batch.store import default_state_dir, open_store
 from workbench.errors import SourceNotFoundError
 
@@ -20,6 +20,8 @@ class BatchStatus:
     counts: dict[str, int] = field(default_factory=dict)  # every status, zeros included
     sweeps: int = 0
     problems: list[dict] = field(default_factory=list)  # failed and quarantined rows
+    # done rows whose logged poses disagree with the scans (`PoseHealth.suspect`)
+    pose_suspect: list[dict] = field(default_factory=list)
 
     @property
     def total(self) -> int:
@@ -42,6 +44,9 @@ def batch_status(out: str, *, state_dir: str | None = None) -> BatchStatus:
         st = BatchStatus(out=out, ledger=str(state / LEDGER_NAME), counts=counts)
         for r in ledger.rows():
             st.sweeps += r["sweeps"] if r["status"] == Status.DONE.value else 0
+            health = pose_health_of(r)
+            if r["status"] == Status.DONE.value and health.get("suspect"):
+                st.pose_suspect.append({"input": r["input_uri"], "pose_health": health})
             if r["status"] in (Status.FAILED.value, Status.QUARANTINED.value):
                 st.problems.append({"input": r["input_uri"], "status": r["status"],
                                     "attempts": r["attempts"], "error_class": r["error_class"],

@@ -200,10 +200,11 @@ def _run(job: Job) -> JobOutcome:
         "checkpoint_sha256": job.checkpoint_sha256, "tool_version": job.tool_version,
         "sweeps": summary.sweeps, "seconds": summary.seconds, "host": socket.gethostname(),
         "finished_at": time.time(), "health_ok": summary.health_ok,
+        "pose_health": summary.pose_health,
     }
     store.write_json(sidecar_name(job.output_name), sidecar)  # after the output: see store.py
     return JobOutcome(job.key, output_uri=store.uri(job.output_name), output_sha256=out_sha,
                       output_stamp=out_stamp, sweeps=summary.sweeps,
                       summary={"health_ok": summary.health_ok, "health": summary.health,
                                "tracks": summary.tracks, "resets": summary.resets,
-                               "skipped": summary.skipped})
+                               "skipped": summary.skipped, "pose_health": summary.pose_health})
