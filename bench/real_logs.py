@@ -1,10 +1,11 @@
 """What annotate publishes on the real samples, scored as a user would see it.
 
     .venv/bin/python bench/real_logs.py [--method hybrid --method amdnet --method rigid]
-        [--ego-motion refine] [--no-tf] [--rigid FIELD=VALUE] [--av2 DIR] [--kitti DIR]
+        [--ego-motion refine] [--no-tf] [--rigid FIELD=VALUE] [--weights CKPT] [--av2 DIR]
+        [--kitti DIR]
 
 Each sample is imported (`workbench import av2|kitti`) into a temporary folder and annotated with
-the shipped weights and annotate's defaults (`--method`, `--ego-motion` as given); then the
+the shipped weights (or `--weights`) and annotate's defaults (`--method`, `--ego-motion` as given); then the
 output's own channels are read back (`viz.motion_mcap.read_motion_frames`):
 
 - Argoverse 2 pair (`/motion/points` of the second sweep against the dataset's flow labels in
@@ -49,13 +50,13 @@ RANGE_M = 50.0
 
 
 def annotate(log: Path, out: Path, method: Method, mode: PoseMode,
-             rigid: RigidConfig = RigidConfig()) -> tuple[list, dict]:
+             rigid: RigidConfig = RigidConfig(), weights: Path | None = None) -> tuple[list, dict]:
     config = AnnotateConfig(method=method, ego_motion=EgoMotionConfig(mode=mode), torch_threads=1,
                             rigid=rigid)
     t = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        summary = annotate_log(log, out, config=config, overwrite=True)
+        summary = annotate_log(log, out, config=config, weights=weights, overwrite=True)
     wall = time.perf_counter() - t
     frames = list(read_motion_frames(out))
     return frames, {"wall_s": round(wall, 2), "sweeps": summary.sweeps,
@@ -118,6 +119,7 @@ def main() -> None:
     ap.add_argument("--skip-kitti", action="store_true")
     ap.add_argument("--rigid", action="append", default=[], metavar="FIELD=VALUE",
                     help="a RigidConfig field for this run (repeat)")
+    ap.add_argument("--weights", type=Path, default=None, help="a checkpoint (default: shipped)")
     args = ap.parse_args()
     defaults = RigidConfig()
     rigid = RigidConfig(**{k: type(getattr(defaults, k))(v) for k, v in
@@ -136,12 +138,15 @@ def main() -> None:
                 copy_without_topics(kitti, tmp / "kitti_no_tf.mcap", ("/tf", "/tf_static"))
                 kitti = tmp / "kitti_no_tf.mcap"
         for method in methods:
-            report = {"method": method.value, "ego_motion": mode.value, "rigid": args.rigid}
+            report = {"method": method.value, "ego_motion": mode.value, "rigid": args.rigid,
+                      "weights": str(args.weights or "shipped")}
             if not args.skip_av2:
-                frames, info = annotate(av2, tmp / "av2.motion.mcap", method, mode, rigid)
+                frames, info = annotate(av2, tmp / "av2.motion.mcap", method, mode, rigid,
+                                        args.weights)
                 report["av2"] = {**score_av2(av2, frames), **info}
             if not args.skip_kitti:
-                frames, info = annotate(kitti, tmp / "kitti.motion.mcap", method, mode, rigid)
+                frames, info = annotate(kitti, tmp / "kitti.motion.mcap", method, mode, rigid,
+                                        args.weights)
                 rows = score_kitti(frames)
                 report["kitti"] = {"per_sweep": rows, **info,
                                    "others_mean_4_6": round(float(np.mean(
