@@ -9,7 +9,9 @@ their own state and ego motion, as annotate feeds them.
 
 Why the backbone only (`bench/int8_study.py`, docs/NOTES.md): every convolution in int8 is
 0.76x the fp32 graph's time but calls 16 % more static points moving on the validation logs;
-the backbone alone is 0.85x with every validation figure within 1.4 % of the torch path. The
+the backbone alone is 0.84-0.87x and costs less, but how much depends on the weights (within
+1.4 % of the torch path for those of 2026-12-17, +9 % static points called moving for those of
+2026-12-24): score a graph with `bench/int8_study.py` before relying on it. The
 graph has the fp32 graph's inputs and outputs, so `MotionStream(..., runtime="onnxruntime",
 onnx_graph=FILE)` and `annotate --runtime onnxruntime --onnx-graph FILE` run it. Needs the
 `[onnx]` extra (onnx and onnxruntime).
