@@ -252,7 +252,8 @@ def rigid_motion(curr_xyz: np.ndarray, prev_xyz: np.ndarray, curr_from_prev: np.
         # Every hypothesis is scored on the same sample of the cluster's current points.
         cs = cp if len(cp) <= c.score_points else cp[rng.choice(len(cp), c.score_points,
                                                                  replace=False)]
-        score0, in0 = _score(cs, pp_tree, np.eye(4), c)
+        cs = cs.astype(np.float64)  # once for every hypothesis's score
+        score0, in0 = _score(cs, pp_tree, None, c)
         best, best_score, best_in = None, np.inf, 0.0
         icp = _Icp(cp, pp, c)
         centre = icp.centre
@@ -377,14 +378,18 @@ class _Icp:
     fit with a turn far from the sensor would be dropped as wandering."""
 
     def __init__(self, cp: np.ndarray, pp: np.ndarray, c: RigidConfig) -> None:
+        self._cp, self._pp, self._c = cp, pp, c
+        self.centre = cp.mean(axis=0).astype(np.float64)
+        self._ok = None  # the clouds are voxelised at the first fit (many clusters need none)
+
+    def _prepare(self) -> None:
         import small_gicp
 
-        self._sg, self._c = small_gicp, c
-        self.centre = cp.mean(axis=0).astype(np.float64)
+        c, self._sg = self._c, small_gicp
         self._target = small_gicp.voxelgrid_sampling(
-            np.ascontiguousarray(cp - self.centre, np.float64), c.icp_voxel_m)
+            np.ascontiguousarray(self._cp - self.centre, np.float64), c.icp_voxel_m)
         self._source = small_gicp.voxelgrid_sampling(
-            np.ascontiguousarray(pp - self.centre, np.float64), c.icp_voxel_m)
+            np.ascontiguousarray(self._pp - self.centre, np.float64), c.icp_voxel_m)
         self._ok = min(self._target.size(), self._source.size()) >= _ICP_MIN_POINTS
         self._tree = small_gicp.KdTree(self._target) if self._ok else None
 
@@ -394,6 +399,8 @@ class _Icp:
         `_ICP_MIN_POINTS` voxels and for a result that wanders more than
         `icp_max_correspondence_m` from `t` (the shift of the cluster's centre). The result
         is in the sensor frame."""
+        if self._ok is None:
+            self._prepare()
         if not self._ok:
             return None
         c = self._c
@@ -429,10 +436,13 @@ def _planar(yaw: float, t_xy) -> np.ndarray:
 _ICP_MIN_POINTS = 30  # small_gicp warns on (and cannot constrain) smaller clouds
 
 
-def _score(cp: np.ndarray, pp_tree: cKDTree, T: np.ndarray, c: RigidConfig) -> tuple[float, float]:
+def _score(cp: np.ndarray, pp_tree: cKDTree, T: np.ndarray | None,
+           c: RigidConfig) -> tuple[float, float]:
     """How well the motion T explains the cluster: the mean distance, capped at `score_cap_m`,
     from each current point to the nearest previous point moved by T (T maps previous points
-    forward, so current points are moved back by T^-1), and the share within `inlier_m`."""
-    back = transform_points(np.linalg.inv(T), cp.astype(np.float64))
+    forward, so current points are moved back by T^-1), and the share within `inlier_m`.
+    `cp` (N, 3) float64; T None is zero motion (the points as they are: what the identity
+    transform gives, exactly)."""
+    back = cp if T is None else transform_points(np.linalg.inv(T), cp)
     d, _ = pp_tree.query(back, k=1, distance_upper_bound=c.score_cap_m)
     return float(np.minimum(d, c.score_cap_m).mean()), float(np.mean(d <= c.inlier_m))
