@@ -170,13 +170,14 @@ def _expand_local(src: str, exclude: str | None, origin: str) -> list[LogRef]:
     if os.path.isdir(p):
         if _split_bag(p):
             return [LogRef(p, _local_stamp(p))]
-        splits = sorted(os.path.dirname(m) for m in _glob.glob(os.path.join(p, "**", "metadata.yaml"),
-                                                               recursive=True)
-                        if _split_bag(os.path.dirname(m)))
+        splits = {os.path.dirname(m) for m in _glob.glob(os.path.join(p, "**", "metadata.yaml"),
+                                                         recursive=True)
+                  if _split_bag(os.path.dirname(m))}
+        # A rosbag2 folder is flat: its storage files are its own, named by it instead.
         hits = sorted([h for suffix in LOG_SUFFIXES
                        for h in _glob.glob(os.path.join(p, "**", "*" + suffix), recursive=True)
                        if os.path.isfile(h)  # a folder named *.mcap is not a log
-                       and not any(_under(h, b) for b in splits)] + splits)
+                       and os.path.dirname(h) not in splits] + list(splits))
         return [LogRef(h, _local_stamp(h)) for h in hits
                 if _visible(h, p) and not _under(h, exclude)]
     if os.path.isfile(p):
