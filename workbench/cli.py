@@ -57,6 +57,8 @@ def _sweeps_points(s) -> str:
     return f"{_plural(s.sweeps, 'sweep')}, {_plural(s.points, 'point')}{span}"
 
 
+_WEIGHTS_HELP = ("Checkpoint, or a shipped network: default (the accurate one, used when this is "
+                 "not given) or fast (about twice as fast a sweep; docs/RESULTS.md).")
 _RUNTIME_HELP = ("The network's engine: torch, or onnxruntime (the exported graph; needs the onnx "
                  "extra, pip install 'motion-workbench[onnx]').")
 
@@ -129,7 +131,7 @@ def annotate_cmd(
     log: Path = typer.Argument(..., help="The input MCAP log (never modified)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default LOG.motion.mcap)."),
     rrd: Optional[Path] = typer.Option(None, "--rrd", help="Also write a rerun recording."),
-    weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint (default: shipped)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     lidar_topic: Optional[str] = typer.Option(None, "--lidar-topic", help="LiDAR topic (auto)."),
     pose_source: Optional[str] = typer.Option(None, "--pose-source", help="'tf' or a pose topic (auto)."),
     start: Optional[float] = typer.Option(None, "--start", help="Seconds after the log start."),
@@ -307,6 +309,15 @@ def train_cmd(
         "car,pedestrian", "--label-classes",
         help="Comma-separated box classes that are labels (others are unlabelled: ignored when "
              "they move, static otherwise). Add parked_car for the simulator's parked cars."),
+    teacher: Optional[Path] = typer.Option(
+        None, "--teacher", help="Distil from this checkpoint: its grids are a second target on "
+                                "every cell (give it again with --resume)."),
+    distill_weight: float = typer.Option(
+        1.0, "--distill-weight", help="With --teacher: weight of the distillation loss."),
+    model_set: list[str] = typer.Option(
+        [], "--set", metavar="FIELD=VALUE",
+        help="A new run's network: a ModelConfig field, e.g. --set state_stride=2 (repeatable; "
+             "JSON values)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log.
@@ -317,8 +328,12 @@ def train_cmd(
     workbench train logs/*.mcap -o runs/a --steps 20000
     workbench train logs/*.mcap -o runs/a --steps 40000 --resume
     workbench train pseudo/*.pseudo.mcap --labels pseudo --init shipped.safetensors -o runs/p
+    workbench train logs/*.mcap -o runs/fast --set state_stride=2 --set backbone_width=16 \
+        --set fpn_channels=16 --teacher shipped.safetensors --loss-sweeps 4
     ```
     """
+    import json
+
     from workbench.model import ModelConfig
     from workbench.sim.config import parse_enum
     from workbench.train import LabelSet, LabelSource, TrainConfig, train
@@ -332,16 +347,34 @@ def train_cmd(
         cache_dir=None if cache_dir is None else str(cache_dir), loss_sweeps=loss_sweeps,
         stretch_prob=stretch_prob, background_velocity_weight=background_velocity_weight,
         label_classes=tuple(c.strip() for c in label_classes.split(",")),
+        distill_weight=distill_weight if teacher is not None else 0.0,
     )
+    overrides = {}
+    for item in model_set:
+        field_name, sep, value = item.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value  # a bare string, e.g. --set variant=rnn
+        overrides[field_name.strip()] = tuple(parsed) if isinstance(parsed, list) else parsed
+    if intensity_scale is not None:
+        overrides["intensity_scale"] = intensity_scale
     if init is not None:
         model_config = None  # the checkpoint's
-        if intensity_scale is not None:
-            raise typer.BadParameter("--intensity-scale comes from the --init checkpoint")
+        if overrides:
+            raise typer.BadParameter("--set and --intensity-scale come from the --init checkpoint")
     else:
-        model_config = (ModelConfig() if intensity_scale is None
-                        else ModelConfig(intensity_scale=intensity_scale))
+        try:
+            model_config = ModelConfig.from_dict(overrides)
+        except ConfigError as e:
+            raise typer.BadParameter(str(e), param_hint="--set") from e
+    from workbench.model import weights_path
+
     r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet,
-              init_weights=init)
+              init_weights=None if init is None else weights_path(init),
+              teacher_weights=None if teacher is None else weights_path(teacher))
     typer.echo(f"trained to step {r.steps} ({r.seconds_per_step:.2f} s/step); last loss "
                f"{r.last_loss:.4f}; model {r.final_checkpoint}; loss log {r.loss_log}")
 
@@ -435,7 +468,7 @@ def average_weights_cmd(
 
 @app.command("export")
 def export_cmd(
-    weights: Optional[Path] = typer.Argument(None, help="Checkpoint (default: shipped)."),
+    weights: Optional[Path] = typer.Argument(None, help=_WEIGHTS_HELP),
     fmt: str = typer.Option("onnx", "--format", help="onnx (the only format for now)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx, "
                                                                  "or amdnet_rnn.onnx here)."),
@@ -467,12 +500,11 @@ def export_cmd(
         raise typer.BadParameter(f"--format must be onnx, got {fmt!r}")
     if calibration is not None and not int8:
         raise typer.BadParameter("--calibration calibrates an --int8 export; add --int8")
-    from workbench.model import (checkpoint_sha256, default_weights_path, export_onnx,
-                                 load_checkpoint)
+    from workbench.model import checkpoint_sha256, export_onnx, load_checkpoint, weights_path
 
-    path = weights if weights is not None else default_weights_path()
-    if out is None:
-        out = path.with_suffix(".onnx") if weights is not None else Path(path.stem + ".onnx")
+    path = weights_path(weights)
+    if out is None:  # beside the user's checkpoint; a shipped network's goes here
+        out = path.with_suffix(".onnx") if path == weights else Path(path.stem + ".onnx")
     model, _ = load_checkpoint(path)
     c = model.config
     if int8:
@@ -551,8 +583,9 @@ def eval_cmd(
     sim_duration: Optional[float] = typer.Option(None, "--sim-duration",
                                                  help="Seconds per simulated log (preset: 20)."),
     weights: list[str] = typer.Option([], "--weights", help="NAME=PATH of an AMDNet or FlowNet3D "
-                                      "checkpoint; repeat for variants (default: the shipped AMDNet "
-                                      "weights, if installed)."),
+                                      "checkpoint (PATH may be a shipped network: default, fast); "
+                                      "repeat for variants (default: the shipped AMDNet weights, "
+                                      "if installed)."),
     baselines: str = typer.Option("zero,icp-global,icp-pointwise,oracle,rigid,flownet3d",
                                   "--baselines", help="Comma-separated baselines (flownet3d: the "
                                   "shipped FlowNet3D weights); '' for none."),
@@ -583,14 +616,14 @@ def eval_cmd(
     """
     from workbench.eval import EvalConfig, MetricsConfig, ObjectMetricsConfig, run_eval
     from workbench.eval import simulate_benchmark as simulate
-    from workbench.model import default_weights_path
+    from workbench.model import default_weights_path, weights_path
 
     named = {}
     for item in weights:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             _fail(ValueError(f"--weights takes NAME=PATH, got {item!r}"))
-        named[name] = Path(path)
+        named[name] = weights_path(path)
     if not weights and default_weights_path().is_file():
         named = {"AMDNet-RNN": default_weights_path()}
     config = EvalConfig(metrics=MetricsConfig(period_s=period), warmup_sweeps=warmup,
@@ -628,7 +661,7 @@ def batch_cmd(
     engine: str = typer.Option("local", "--engine", help="local | ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray: auto or ray://host:port "
                                                                   "(default: a local cluster)."),
-    weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint (default: shipped)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help=_WEIGHTS_HELP),
     retry_failed: bool = typer.Option(False, "--retry-failed",
                                       help="Run failed and quarantined logs again."),
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be processed."),

@@ -141,9 +141,9 @@ def _input_compression(source: McapSource) -> Compression:
 
 
 def _load_model(weights: str | Path | None, device: str, model=None):
-    from workbench.model import checkpoint_sha256, default_weights_path, load_checkpoint
+    from workbench.model import checkpoint_sha256, load_checkpoint, weights_path
 
-    path = Path(weights) if weights is not None else default_weights_path()
+    path = weights_path(weights)
     if model is None:  # batch workers pass the model they loaded once from `weights`
         model, meta = load_checkpoint(path, device=device)
     return model, path, checkpoint_sha256(path)

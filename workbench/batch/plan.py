@@ -54,15 +54,13 @@ class PlannedJob:
 def resolve_weights(weights: str | Path | None) -> tuple[str, str]:
     """(checkpoint path, sha256); loads it once so that a bad checkpoint fails the batch
     up front, not every worker."""
-    from workbench.model import checkpoint_sha256, default_weights_path, load_checkpoint
+    from workbench.model import checkpoint_sha256, load_checkpoint, weights_path
     from workbench.model.checkpoint import load_default_model
 
     if weights is None:
         load_default_model()  # CheckpointError saying what to do when not installed
-        path = default_weights_path()
-    else:
-        path = Path(weights)
-        load_checkpoint(path)
+    path = weights_path(weights)
+    load_checkpoint(path)
     return str(path.resolve()), checkpoint_sha256(path)
 
 

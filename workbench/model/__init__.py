@@ -10,6 +10,7 @@ from workbench import lazy_exports
 if TYPE_CHECKING:
     from workbench.model.amdnet import AMDNet, AMDNetOutput, transform_points
     from workbench.model.checkpoint import (
+        SHIPPED_WEIGHTS,
         average_checkpoints,
         checkpoint_sha256,
         default_weights_path,
@@ -17,6 +18,7 @@ if TYPE_CHECKING:
         load_default_model,
         load_extra_tensors,
         save_checkpoint,
+        weights_path,
     )
     from workbench.model.config import ModelConfig, Runtime, Variant
     from workbench.model.egomotion import warp
@@ -31,6 +33,7 @@ __all__ = [
     "ModelConfig",
     "MotionStream",
     "ResetReason",
+    "SHIPPED_WEIGHTS",
     "Runtime",
     "StepResult",
     "Variant",
@@ -46,12 +49,13 @@ __all__ = [
     "transform_points",
     "voxelize",
     "warp",
+    "weights_path",
 ]
 __getattr__ = lazy_exports(__name__, {
     **dict.fromkeys(["AMDNet", "AMDNetOutput", "transform_points"], "amdnet"),
-    **dict.fromkeys(["average_checkpoints", "checkpoint_sha256", "default_weights_path",
-                     "load_checkpoint", "load_default_model", "load_extra_tensors",
-                     "save_checkpoint"], "checkpoint"),
+    **dict.fromkeys(["SHIPPED_WEIGHTS", "average_checkpoints", "checkpoint_sha256",
+                     "default_weights_path", "load_checkpoint", "load_default_model",
+                     "load_extra_tensors", "save_checkpoint", "weights_path"], "checkpoint"),
     **dict.fromkeys(["ModelConfig", "Runtime", "Variant"], "config"),
     "warp": "egomotion",
     "export_onnx": "export",

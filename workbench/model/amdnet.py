@@ -65,13 +65,17 @@ class AMDNet(nn.Module):
         super().__init__()
         self.config = c = config
         in_features = 6 + (c.num_point_features - 3)  # x, y, z, x-xc, y-yc, z-zc + extras
-        self.encoder = BevEncoder(in_features, c.vfe_channels, c.grid.Z, c.bev_channels)
+        self.encoder = BevEncoder(in_features, c.vfe_channels, c.grid.Z, c.bev_channels,
+                                  stride=c.state_stride)
         if c.variant.is_recurrent:
             self.cell = MotionCell(c.bev_channels, c.hidden_channels, use_odometry=c.variant is Variant.RNN)
         else:
             self.temporal = TemporalConv(c.bev_channels, c.hidden_channels, c.num_sweeps)
-        self.backbone = ResNet18FPN(c.hidden_channels, c.backbone_width, c.fpn_channels)
-        self.heads = MotionHeads(c.fpn_channels, c.hidden_channels, c.head_channels)
+        self.backbone = ResNet18FPN(c.hidden_channels, c.backbone_width, c.fpn_channels,
+                                    input_stride=c.state_stride)
+        # At state_stride 2 the state is at the FPN's stride: no full-resolution skip.
+        skip = c.hidden_channels if c.state_stride == 1 else 0
+        self.heads = MotionHeads(c.fpn_channels, skip, c.head_channels)
         names = c.point_features
         self._intensity_col = names.index("intensity") if "intensity" in names else None
 
@@ -86,13 +90,14 @@ class AMDNet(nn.Module):
         return voxelize(points, batch_index, grid, batch_size)
 
     def encode(self, voxels: Voxels, batch_size: int, grid: GridConfig) -> torch.Tensor:
-        """Voxels -> BEV features X (batch_size, bev_channels, H, W)."""
+        """Voxels -> BEV features X (batch_size, bev_channels, H, W) on `config.state_grid(grid)`."""
         return self.encoder(voxels, batch_size, grid)
 
     def cell_step(self, x: torch.Tensor, hidden_prev: torch.Tensor | None,
                   curr_from_prev_: torch.Tensor | None, grid: GridConfig) -> torch.Tensor:
-        """RNN variants: (B, C, H, W) features + previous state (or None) -> H_i (B, C_h, H, W)."""
-        return self.cell(x, hidden_prev, curr_from_prev_, grid)
+        """RNN variants: (B, C, H, W) features + previous state (or None) -> H_i (B, C_h, H, W),
+        on `config.state_grid(grid)` (`grid` is the outputs' grid)."""
+        return self.cell(x, hidden_prev, curr_from_prev_, self.config.state_grid(grid))
 
     def fuse(self, frames: list[torch.Tensor | None]) -> torch.Tensor:
         """3Dconv / PCT: the aligned maps of the last sweeps, oldest first, each (B, C, H, W) or None
@@ -105,8 +110,10 @@ class AMDNet(nn.Module):
         return self.temporal(stack)
 
     def decode(self, hidden: torch.Tensor) -> AMDNetOutput:
-        """H (B, C_h, H, W) -> velocity (B, 2, H, W) and segmentation logit (B, 1, H, W)."""
-        velocity, seg_logit = self.heads(self.backbone(hidden), hidden)
+        """H (B, C_h, h, w) -> velocity (B, 2, H, W) and segmentation logit (B, 1, H, W) on the
+        outputs' grid (h = H / state_stride)."""
+        velocity, seg_logit = self.heads(self.backbone(hidden),
+                                         hidden if self.config.state_stride == 1 else None)
         return AMDNetOutput(velocity, seg_logit)
 
     # ---- training / batch forward ------------------------------------------------------------

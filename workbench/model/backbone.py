@@ -52,24 +52,36 @@ class ResNet18FPN(nn.Module):
     same stride 4 for the four stages (strides 4, 8, 16, 32, widths w, 2w, 4w, 8w), with the
     stride-2 stem output kept as the finest FPN level so the heads see 0.4 m detail.
     `forward`: (B, C_in, H, W) -> (B, fpn_channels, ceil(H/2), ceil(W/2)).
+
+    `input_stride=2`: the input is already at stride 2 (`ModelConfig.state_stride`): no first
+    stem conv, the input itself is the finest FPN level, and `forward` keeps its size,
+    (B, C_in, h, w) -> (B, fpn_channels, h, w).
     """
 
-    def __init__(self, in_channels: int, width: int = 64, fpn_channels: int = 64):
+    def __init__(self, in_channels: int, width: int = 64, fpn_channels: int = 64,
+                 input_stride: int = 1):
         super().__init__()
+        assert input_stride in (1, 2), input_stride
         w = width
-        self.stem1 = _conv_bn_relu(in_channels, w, stride=2)  # stride 2
-        self.stem2 = _conv_bn_relu(w, w, stride=2)  # stride 4
+        finest = w
+        if input_stride == 1:
+            self.stem1 = _conv_bn_relu(in_channels, w, stride=2)  # stride 2
+            self.stem2 = _conv_bn_relu(w, w, stride=2)  # stride 4
+        else:
+            self.stem1 = nn.Identity()  # the input is at stride 2
+            self.stem2 = _conv_bn_relu(in_channels, w, stride=2)  # stride 4
+            finest = in_channels
         self.layer1 = _stage(w, w, 1)  # stride 4
         self.layer2 = _stage(w, 2 * w, 2)  # stride 8
         self.layer3 = _stage(2 * w, 4 * w, 2)  # stride 16
         self.layer4 = _stage(4 * w, 8 * w, 2)  # stride 32
         self.lateral = nn.ModuleList(
-            nn.Conv2d(c, fpn_channels, 1) for c in (w, w, 2 * w, 4 * w, 8 * w))
+            nn.Conv2d(c, fpn_channels, 1) for c in (finest, w, 2 * w, 4 * w, 8 * w))
         self.out_channels = fpn_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, C, H, W = x.shape
-        c1 = self.stem1(x)  # (B, w, H/2, W/2)
+        c1 = self.stem1(x)  # (B, w, H/2, W/2), or the input itself at input_stride 2
         c2 = self.layer1(self.stem2(c1))  # (B, w, H/4, W/4)
         c3 = self.layer2(c2)  # (B, 2w, H/8, W/8)
         c4 = self.layer3(c3)  # (B, 4w, H/16, W/16)

@@ -21,8 +21,10 @@ __all__ = [
     "load_extra_tensors",
     "average_checkpoints",
     "checkpoint_sha256",
+    "SHIPPED_WEIGHTS",
     "default_weights_path",
     "load_default_model",
+    "weights_path",
 ]
 
 CHECKPOINT_FORMAT = "amdnet-safetensors/1"
@@ -199,9 +201,30 @@ def checkpoint_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+# The networks shipped in `workbench/weights/`, by the name `--weights` takes for them.
+# default: the paper's layout (state on the 0.2 m cells); fast: its distilled student with the
+# state on 0.4 m cells and a backbone half as wide (`ModelConfig.state_stride`), ~2x cheaper.
+SHIPPED_WEIGHTS = {"default": "amdnet_rnn.safetensors", "fast": "amdnet_rnn_fast.safetensors"}
+
+
 def default_weights_path() -> Path:
     """The shipped AMDNet-RNN weights: `workbench/weights/amdnet_rnn.safetensors`."""
-    return Path(__file__).resolve().parents[1] / "weights" / "amdnet_rnn.safetensors"
+    return _shipped("default")
+
+
+def _shipped(name: str) -> Path:
+    return Path(__file__).resolve().parents[1] / "weights" / SHIPPED_WEIGHTS[name]
+
+
+def weights_path(weights: str | Path | None) -> Path:
+    """The checkpoint that `weights` names: None the shipped default, a shipped network's name
+    (`SHIPPED_WEIGHTS`: "default", "fast") unless a file of that name is here, else the path."""
+    if weights is None:
+        return default_weights_path()
+    path = Path(weights)
+    if str(weights) in SHIPPED_WEIGHTS and not path.exists():
+        return _shipped(str(weights))
+    return path
 
 
 def load_default_model(device: str | torch.device = "cpu") -> tuple[AMDNet, dict[str, str]]:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from workbench.errors import ConfigError
 from workbench.grid import GridConfig
@@ -54,6 +54,12 @@ class ModelConfig:
     - `backbone_width`: ResNet18 base width (the paper's ResNet18 uses 64; 32 is the lean default).
     - `fpn_channels`, `head_channels`: FPN and head widths.
     - `num_sweeps`: sweeps per sequence (the 3D conv's temporal kernel for 3Dconv / PCT).
+    - `state_stride`: 1 (the paper's layout) runs the encoder's 3x3 convs, the recurrent cell and
+      the backbone's input at the grid's cells; 2 makes the encoder's first 3x3 conv strided, so
+      that the cell and the backbone run on cells twice the size (`state_grid`; the backbone
+      then has no strided stem of its own) and the heads upsample back to the grid, with no
+      full-resolution skip. About 4x fewer operations in the cell and the encoder; outputs stay
+      on the grid's cells. RNN variants, grids of an even number of cells a side.
     - `seg_threshold`: probability above which a cell is dynamic (binarises the segmentation).
     """
 
@@ -69,6 +75,7 @@ class ModelConfig:
     head_channels: int = 16
     num_sweeps: int = 5
     seg_threshold: float = 0.5
+    state_stride: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.variant, Variant):
@@ -89,13 +96,29 @@ class ModelConfig:
             raise ConfigError(f"num_sweeps must be >= 1, got {self.num_sweeps}")
         if not 0.0 < self.seg_threshold < 1.0:
             raise ConfigError(f"seg_threshold must be in (0, 1), got {self.seg_threshold}")
+        if self.state_stride not in (1, 2):
+            raise ConfigError(f"state_stride must be 1 or 2, got {self.state_stride!r}")
+        if self.state_stride == 2 and not self.variant.is_recurrent:
+            raise ConfigError(f"state_stride 2 is for the recurrent variants, got {self.variant.value}")
+        self.check_grid(self.grid)
 
     @property
     def num_point_features(self) -> int:
         return len(self.point_features)
 
+    def state_grid(self, grid: GridConfig) -> GridConfig:
+        """The grid of the recurrent state (and the warp) for outputs on `grid`: `grid` itself, or
+        the same extent in cells `state_stride` times the size."""
+        if self.state_stride == 1:
+            return grid
+        return replace(grid, cell_m=grid.cell_m * self.state_stride)
+
     def check_grid(self, grid: GridConfig) -> None:
-        """Raise ConfigError unless `grid` has this config's cells and z layers (extent may differ)."""
+        """Raise ConfigError unless `grid` has this config's cells and z layers (extent may differ)
+        and, with `state_stride` 2, an even number of cells a side."""
+        if self.state_stride > 1 and (grid.H % self.state_stride or grid.W % self.state_stride):
+            raise ConfigError(f"state_stride {self.state_stride} needs a grid of a multiple of "
+                              f"{self.state_stride} cells a side, got {grid.H} x {grid.W}")
         ref = self.grid
         same = (abs(grid.cell_m - ref.cell_m) < 1e-9 and abs(grid.z_min_m - ref.z_min_m) < 1e-9
                 and abs(grid.z_max_m - ref.z_max_m) < 1e-9 and abs(grid.z_cell_m - ref.z_cell_m) < 1e-9)

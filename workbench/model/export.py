@@ -64,8 +64,9 @@ class StreamingStep(nn.Module):
     """One streaming step of AMDNet-RNN on a BN-folded copy of `model`.
 
     `forward(point_features, point_voxel, voxel_slot, column_cell, hidden_prev, curr_from_prev)`
-    -> (hidden (1, C_h, H, W), velocity (1, 2, H, W) raw m/s, seg_logit (1, 1, H, W)).
-    `hidden_prev` (1, C_h, H, W) float32 is the previous step's `hidden` (zeros for a sequence's
+    -> (hidden (1, C_h, h, w), velocity (1, 2, H, W) raw m/s, seg_logit (1, 1, H, W)), H x W the
+    grid's cells and h x w the state's (`ModelConfig.state_grid`: the same, or half at
+    `state_stride` 2). `hidden_prev` (1, C_h, h, w) float32 is the previous step's `hidden` (zeros for a sequence's
     first sweep: the warp of zeros is zeros, so this equals the stream's fresh state);
     `curr_from_prev` (1, 4, 4) float64 is `workbench.grid.curr_from_prev` of the two poses
     (any matrix, e.g. the identity, with a zero state).
@@ -81,9 +82,11 @@ class StreamingStep(nn.Module):
         model.config.check_grid(g)
         # `F.affine_grid`'s base grid (normalised x, y, 1 at the cell centres) as a constant, so
         # that the graph samples with one MatMul (the exporter's affine_grid is slow).
+        # The state's grid: the outputs' one, or cells `state_stride` times the size.
+        self.state_grid = s = model.config.state_grid(g)
         identity = torch.eye(2, 3)[None]
-        base = F.affine_grid(identity, [1, 1, g.H, g.W], align_corners=ALIGN_CORNERS)  # (1,H,W,2)
-        base = torch.cat([base, torch.ones(1, g.H, g.W, 1)], -1).reshape(1, g.H * g.W, 3)
+        base = F.affine_grid(identity, [1, 1, s.H, s.W], align_corners=ALIGN_CORNERS)  # (1,h,w,2)
+        base = torch.cat([base, torch.ones(1, s.H, s.W, 1)], -1).reshape(1, s.H * s.W, 3)
         self.register_buffer("base_grid", base, persistent=False)
 
     def forward(self, point_features: torch.Tensor, point_voxel: torch.Tensor,
@@ -99,12 +102,13 @@ class StreamingStep(nn.Module):
         stacked = vf.new_zeros((ncol * Z, C)).index_put((voxel_slot,), vf).reshape(ncol, Z * C)
         cols = enc.squash(stacked)  # (Ncol, C')
         dense = cols.new_zeros((H * W, cols.shape[1])).index_put((column_cell,), cols)  # (H*W, C')
-        x = enc.convs(dense.reshape(1, H, W, -1).permute(0, 3, 1, 2))  # (1, C', H, W)
+        x = enc.convs(dense.reshape(1, H, W, -1).permute(0, 3, 1, 2))  # (1, C', h, w)
         # The warp's theta in float32: ONNX Runtime has no float64 Atan; a BEV warp needs no more.
-        theta = warp_theta(grid, curr_from_prev.to(torch.float32))  # (1, 2, 3)
-        sample_at = (self.base_grid @ theta.transpose(1, 2)).reshape(1, H, W, 2)  # = affine_grid
+        state = self.state_grid
+        theta = warp_theta(state, curr_from_prev.to(torch.float32))  # (1, 2, 3)
+        sample_at = (self.base_grid @ theta.transpose(1, 2)).reshape(1, state.H, state.W, 2)
         warped = F.grid_sample(hidden_prev, sample_at, mode="bilinear", padding_mode="zeros",
-                               align_corners=ALIGN_CORNERS)  # (1, C_h, H, W)
+                               align_corners=ALIGN_CORNERS)  # (1, C_h, h, w)
         cell = net.cell
         hidden = cell.update(cell.fuse(torch.cat([x, warped], dim=1)))
         out = net.decode(hidden)
@@ -137,7 +141,8 @@ def _example(step: StreamingStep) -> tuple[torch.Tensor, ...]:
     xyz = lo + (hi - lo) * torch.rand(n, 3, generator=g)
     pts = torch.cat([xyz, torch.rand(n, config.num_point_features - 3, generator=g)], 1)
     inputs = step_inputs(voxelize(pts, torch.zeros(n, dtype=torch.int64), grid, 1), grid)
-    hidden = torch.zeros(1, config.hidden_channels, grid.H, grid.W)
+    state = step.state_grid
+    hidden = torch.zeros(1, config.hidden_channels, state.H, state.W)
     return (*inputs, hidden, torch.eye(4, dtype=torch.float64)[None])
 
 

@@ -21,6 +21,7 @@ class OutputHead(nn.Module):
     skip from the full-resolution state so each 0.2 m cell keeps its own detail.
 
     `forward(features (B, C_f, h, w), full (B, C_h, H, W))` -> (B, out, H, W), h = ceil(H/2).
+    With `full_channels=0` there is no skip: `full` is None and the output is (B, out, 2h, 2w).
     """
 
     def __init__(self, in_channels: int, full_channels: int, head_channels: int, out_channels: int):
@@ -31,12 +32,14 @@ class OutputHead(nn.Module):
         # A 2x2 stride-2 transposed conv written as a 1x1 conv to 4 sub-cells + pixel shuffle:
         # the same map, on CPU several times faster than ConvTranspose2d.
         self.up = nn.Conv2d(head_channels, 4 * out_channels, 1)
-        self.skip = nn.Conv2d(full_channels, out_channels, 1, bias=False)
+        self.skip = nn.Conv2d(full_channels, out_channels, 1, bias=False) if full_channels else None
 
-    def forward(self, features: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, full: torch.Tensor | None) -> torch.Tensor:
+        up = F.pixel_shuffle(_pointwise(self.up, self.conv(features)), 2)  # (B, out, 2h, 2w)
+        if self.skip is None:
+            return up
         B, C, H, W = full.shape
-        up = F.pixel_shuffle(_pointwise(self.up, self.conv(features)), 2)[:, :, :H, :W]  # (B, out, H, W)
-        return up + _pointwise(self.skip, full)
+        return up[:, :, :H, :W] + _pointwise(self.skip, full)
 
 
 class MotionHeads(nn.Module):
@@ -47,5 +50,5 @@ class MotionHeads(nn.Module):
         self.velocity = OutputHead(in_channels, full_channels, head_channels, 2)
         self.segmentation = OutputHead(in_channels, full_channels, head_channels, 1)
 
-    def forward(self, features: torch.Tensor, full: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, features: torch.Tensor, full: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         return self.velocity(features, full), self.segmentation(features, full)

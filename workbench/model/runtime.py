@@ -85,6 +85,7 @@ class OnnxStep:
         self._ort = require_onnxruntime()
         self.grid = grid if grid is not None else model.config.grid
         self.hidden_channels = model.config.hidden_channels
+        self.state_grid = model.config.state_grid(self.grid)  # the hidden state's cells
         self.threads = threads
         if graph is None:
             self._key = _graph_key(model, self.grid)
@@ -117,7 +118,8 @@ class OnnxStep:
         """The graph's inputs by name for `step`'s arguments (also what a calibration set holds)."""
         g = self.grid
         if hidden_prev is None:  # a fresh state: zeros, warped by anything
-            hidden_prev = torch.zeros(1, self.hidden_channels, g.H, g.W)
+            state = self.state_grid
+            hidden_prev = torch.zeros(1, self.hidden_channels, state.H, state.W)
             curr_from_prev = None
         matrix = (np.eye(4)[None] if curr_from_prev is None
                   else curr_from_prev.detach().cpu().double().numpy())  # (1, 4, 4)

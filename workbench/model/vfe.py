@@ -157,16 +157,20 @@ class ColumnSquash(nn.Module):
 
 
 class BevEncoder(nn.Module):
-    """Voxels -> BEV features X (B, C', H, W): VFE, vertical stack, sparse 1x1 squash, two 3x3 convs."""
+    """Voxels -> BEV features X (B, C', H, W): VFE, vertical stack, sparse 1x1 squash, two 3x3 convs.
+
+    `stride` 2 makes the first 3x3 conv strided: X is then (B, C', H/2, W/2).
+    """
 
     def __init__(self, in_point_features: int, vfe_channels: tuple[int, ...], num_layers_z: int,
-                 bev_channels: int):
+                 bev_channels: int, stride: int = 1):
         super().__init__()
+        self.stride = stride
         self.vfe = VoxelFeatureEncoder(in_point_features, vfe_channels)
         self.num_layers_z = num_layers_z
         self.squash = ColumnSquash(vfe_channels[-1] * num_layers_z, bev_channels)
         self.convs = nn.Sequential(
-            nn.Conv2d(bev_channels, bev_channels, 3, padding=1, bias=False),
+            nn.Conv2d(bev_channels, bev_channels, 3, stride=stride, padding=1, bias=False),
             nn.BatchNorm2d(bev_channels), nn.ReLU(inplace=True),
             nn.Conv2d(bev_channels, bev_channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(bev_channels), nn.ReLU(inplace=True),

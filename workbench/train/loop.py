@@ -58,6 +58,9 @@ class TrainConfig:
     sidecars (`workbench pseudo-label`), `mixed` both; windows are drawn uniformly over all logs'
     windows, and the loss on a pseudo-labelled box's cells is weighted by its confidence
     (`workbench.train.confidence`).
+    `distill_weight`: with a teacher checkpoint (`train(..., teacher_weights=)`), the weight of
+    the distillation loss added to the labels' (`workbench.train.distill`; 0 = off);
+    `distill_seg_weight` weighs its segmentation term against its velocity term.
     """
 
     steps: int = 400_000
@@ -90,6 +93,8 @@ class TrainConfig:
     stretch_prob: float = 0.0
     background_velocity_weight: float = 0.0
     labels: LabelSet = LabelSet.GT
+    distill_weight: float = 0.0
+    distill_seg_weight: float = 100.0
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or self.num_sweeps < 1:
@@ -120,6 +125,9 @@ class TrainConfig:
                               "pseudo-labels with labels=LabelSet.PSEUDO or MIXED")
         if not isinstance(self.labels, LabelSet):
             raise ConfigError(f"labels must be a LabelSet, got {self.labels!r}")
+        if not (self.distill_weight >= 0 and self.distill_seg_weight >= 0):
+            raise ConfigError(f"distill_weight and distill_seg_weight must be >= 0, got "
+                              f"{self.distill_weight}, {self.distill_seg_weight}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -230,7 +238,8 @@ def _read_log(path: Path, upto_step: int) -> list[dict]:
 
 def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.PathLike, *,
           model_config=None, resume: bool = False, progress: bool = True,
-          init_weights: str | os.PathLike | None = None) -> TrainResult:
+          init_weights: str | os.PathLike | None = None,
+          teacher_weights: str | os.PathLike | None = None) -> TrainResult:
     """Train AMDNet on `logs` (MCAP with label boxes) into `out_dir` and return the result.
 
     `model_config`: the network to build (default `ModelConfig()`); on `resume` the network comes
@@ -238,6 +247,9 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     `out_dir` that already holds a run raises `OutputExistsError`. `init_weights`: a checkpoint
     that a new run starts from (fine-tuning; its config is the network's; ignored once the run
     has a checkpoint of its own, so a resumed fine-tune continues where it stopped).
+    `teacher_weights`: a checkpoint to distil from (`config.distill_weight` > 0; give it again on
+    `resume`); a fresh run without `init_weights` starts from the teacher's tensors wherever
+    the student has a tensor of the same name and shape (`workbench.train.distill`).
     """
     from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
     from workbench.model.loss import amdnet_loss
@@ -247,6 +259,12 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
     if not logs:
         raise ConfigError("train needs at least one log")
     _label_kinds(config, logs)  # before the run folder is made
+    if (config.distill_weight > 0) != (teacher_weights is not None):
+        raise ConfigError("distillation needs both a teacher checkpoint (--teacher) and "
+                          f"distill_weight > 0; got teacher {teacher_weights}, weight "
+                          f"{config.distill_weight}")
+    if teacher_weights is not None and not Path(teacher_weights).is_file():
+        raise ConfigError(f"{teacher_weights}: no such teacher checkpoint")
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device 'cuda' asked for, but torch sees no CUDA device")
     previous_threads = torch.get_num_threads()
@@ -254,13 +272,14 @@ def train(config: TrainConfig, logs: list[str | os.PathLike], out_dir: str | os.
         torch.set_num_threads(config.num_threads)
     try:
         return _train(config, logs, out_dir, model_config, resume, progress,
-                      None if init_weights is None else Path(init_weights))
+                      None if init_weights is None else Path(init_weights),
+                      None if teacher_weights is None else Path(teacher_weights))
     finally:
         torch.set_num_threads(previous_threads)  # a library call leaves the process as it was
 
 
 def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, resume: bool,
-           progress: bool, init_weights: Path | None) -> TrainResult:
+           progress: bool, init_weights: Path | None, teacher_weights: Path | None) -> TrainResult:
     from workbench.model import AMDNet, ModelConfig, load_checkpoint, save_checkpoint
     from workbench.model.loss import amdnet_loss
 
@@ -281,6 +300,17 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
     else:
         torch.manual_seed(config.seed)  # the initial weights are part of the run's seed
         model = AMDNet(model_config or ModelConfig())
+    teacher = None
+    if teacher_weights is not None:
+        from workbench.train.distill import init_from_teacher, load_teacher
+
+        from workbench.model.inference import optimize_for_inference
+
+        teacher = load_teacher(teacher_weights, device)
+        model.config.check_grid(teacher.config.grid)
+        if state is None and init_weights is None:
+            init_from_teacher(model, teacher)
+        teacher = optimize_for_inference(teacher)  # the same outputs, folded and faster
     model_config = model.config
     if config.loss_sweeps > 1 and not model_config.variant.is_recurrent:
         raise ConfigError(f"loss_sweeps={config.loss_sweeps} needs a recurrent variant, got "
@@ -310,6 +340,8 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
             "logs": json.dumps([p.name for p in logs])}
     if init_weights is not None:
         meta["init_weights"] = init_weights.name
+    if teacher_weights is not None:
+        meta["teacher_weights"] = teacher_weights.name
     history: list[dict] = []
     t0 = time.perf_counter()
     with _progress(progress, start, config.steps) as advance, open(log_path, "a") as log_file:
@@ -324,6 +356,16 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
                 parts = confidence_weighted_loss(
                     out, batch.labels, batch.weight, alpha=config.alpha, beta=config.beta,
                     background_weight=config.background_velocity_weight)
+            rec_extra = {}
+            if teacher is not None:
+                from workbench.train.distill import distill_loss
+
+                with torch.no_grad():
+                    teacher_out = _forward(teacher, batch)
+                kd = distill_loss(out, teacher_out, ~batch.labels.ignore.bool(),
+                                  seg_weight=config.distill_seg_weight)
+                parts = parts._replace(total=parts.total + config.distill_weight * kd.total)
+                rec_extra = {"kd_vel": kd.vel.item(), "kd_seg": kd.seg.item()}
             optimizer.zero_grad(set_to_none=True)
             parts.total.backward()
             if config.grad_clip_norm > 0:
@@ -332,7 +374,8 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
             optimizer.step()
             scheduler.step()
             rec = {"step": step, "loss": parts.total.item(), "vel": parts.vel.item(),
-                   "seg": parts.seg.item(), "lr": lr, "time_s": time.perf_counter() - t0}
+                   "seg": parts.seg.item(), **rec_extra, "lr": lr,
+                   "time_s": time.perf_counter() - t0}
             history.append(rec)
             log_file.write(json.dumps(rec) + "\n")
             log_file.flush()
