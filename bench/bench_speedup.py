@@ -3,12 +3,16 @@ voxelise and VFE stages, and the whole `workbench annotate` process on the demo 
 
     git worktree add ../base COMMIT            # the code to compare against
     .venv/bin/python bench/bench_speedup.py --baseline ../base [--threads 2] [--reps 8]
-        [--rounds 3] [--annotate-rounds 3] [--skip-model] [--skip-annotate]
+        [--rounds 3] [--annotate-rounds 3] [--skip-model] [--skip-annotate] [--fast CKPT|none]
+        [--network-alone] [--int8 FILE]
 
 Every figure comes from a fresh child interpreter run in one tree (its own `workbench` first
-on the path), and the children alternate round by round (baseline, torch, onnxruntime), so a
-CPU shared with other jobs slows all alike; figures are medians over rounds of each child's
-median. Model step: `MotionStream.step` with the shipped weights on the KITTI sweeps (~124k
+on the path), and the children alternate round by round (baseline, torch, onnxruntime, fast,
+fast on ONNX Runtime), so a CPU shared with other jobs slows all alike; figures are medians over
+rounds of each child's median. `fast` is the shipped fast network (`--weights fast`; `--fast
+CKPT` another checkpoint). `--network-alone` adds annotate children with `--method amdnet`,
+the work the baseline's default did (today's default, hybrid, adds the rigid check).
+Model step: `MotionStream.step` with the shipped weights on the KITTI sweeps (~124k
 points; a 10 m/s, turning pose each step) at `--threads` torch / ONNX Runtime threads, after 3
 warm-up steps. Stages (torch paths): `voxelise` is `AMDNet.voxelize`, `VFE` is `AMDNet.encode`
 as bench/bench_model.py times them (it includes the two 3x3 convs, timed alone too, so the
@@ -32,6 +36,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti-odometry-00" / "sequences" / "00" / "velodyne"
@@ -44,8 +49,8 @@ from pathlib import Path
 threads, reps, runtime, folder = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 clock = time.thread_time if sys.argv[5] == "cpu" else time.perf_counter
 torch.set_num_threads(threads)
-from workbench.model import MotionStream, load_default_model
-model, _ = load_default_model()
+from workbench.model import MotionStream, load_checkpoint, load_default_model
+model, _ = load_default_model() if sys.argv[6] == "default" else load_checkpoint(sys.argv[6])
 if runtime == "baseline":
     stream = MotionStream(model)
 elif runtime.startswith("int8="):  # the int8 graph of `workbench export --int8`
@@ -82,22 +87,39 @@ def _child_env(tree: Path, cache: Path) -> dict:
     return {**os.environ, "PYTHONPATH": str(tree), "WORKBENCH_CACHE_DIR": str(cache)}
 
 
-def _step(tree: Path, runtime: str, args, cache: Path) -> dict:
-    done = subprocess.run([sys.executable, "-c", _STEP_CHILD, str(args.threads), str(args.reps), runtime,
-                           str(KITTI), "cpu" if args.cpu_clock else "wall"], cwd=tree, env=_child_env(tree, cache), capture_output=True,
-                          text=True, timeout=900)
+class Child(NamedTuple):
+    """One side of the comparison: a tree, the network's engine and weights, annotate's method
+    (None: each tree's default; the baseline's default ran the network alone)."""
+
+    tree: Path
+    runtime: str
+    weights: str = "default"  # "default": the tree's shipped weights; else a checkpoint path
+    method: str | None = None
+
+
+def _step(child: Child, args, cache: Path) -> dict:
+    done = subprocess.run([sys.executable, "-c", _STEP_CHILD, str(args.threads), str(args.reps),
+                           child.runtime, str(KITTI), "cpu" if args.cpu_clock else "wall",
+                           child.weights], cwd=child.tree, env=_child_env(child.tree, cache),
+                          capture_output=True, text=True, timeout=900)
+    tree, runtime = child.tree, child.runtime
     if done.returncode:
         raise SystemExit(f"{tree} {runtime}: {done.stderr[-2000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _annotate(tree: Path, runtime: str | None, out: Path, cache: Path) -> tuple[float, float, int]:
+def _annotate(child: Child, out: Path, cache: Path) -> tuple[float, float, int]:
     """(wall s, CPU s of the whole process, sweeps)."""
+    tree, runtime = child.tree, child.runtime
     cmd = [sys.executable, "-m", "workbench.cli", "annotate", str(DEMO), "-o", str(out), "--force", "--json"]
-    if runtime is not None and runtime.startswith("int8="):
+    if runtime.startswith("int8="):
         cmd += ["--runtime", "onnxruntime", "--onnx-graph", runtime[len("int8="):]]
-    elif runtime is not None:
+    elif runtime != "baseline":
         cmd += ["--runtime", runtime]
+    if child.weights != "default":
+        cmd += ["--weights", child.weights]
+    if child.method is not None:
+        cmd += ["--method", child.method]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(cmd, cwd=tree, env=_child_env(tree, cache), capture_output=True, text=True,
@@ -125,26 +147,46 @@ def main() -> None:
     ap.add_argument("--cpu-clock", action="store_true",
                     help="model step in the child's thread CPU time (needs --threads 1): a figure that "
                          "other jobs on a shared CPU do not inflate")
+    ap.add_argument("--fast", default="fast",
+                    help="the fast network's checkpoint (default: the shipped one); 'none' to skip it")
+    ap.add_argument("--network-alone", action="store_true",
+                    help="annotate also with --method amdnet (the method the baseline's default ran)")
     args = ap.parse_args()
     if args.cpu_clock and args.threads != 1:
         ap.error("--cpu-clock needs --threads 1 (the clock sees one thread)")
     base = args.baseline.resolve()
-    engines = {"baseline": "baseline", "torch": "torch", "onnxruntime": "onnxruntime"}
+    engines = {"baseline": Child(base, "baseline"), "torch": Child(ROOT, "torch"),
+               "onnxruntime": Child(ROOT, "onnxruntime")}
     if args.int8 is not None:
-        engines["int8"] = f"int8={args.int8.resolve()}"
+        engines["int8"] = Child(ROOT, f"int8={args.int8.resolve()}")
+    if args.fast != "none":
+        sys.path.insert(0, str(ROOT))
+        from workbench.model import weights_path
+
+        fast = str(weights_path(args.fast).resolve())
+        engines["fast"] = Child(ROOT, "torch", fast)
+        engines["fast ORT"] = Child(ROOT, "onnxruntime", fast)
+    annotate_engines = dict(engines)
+    if args.network_alone:
+        annotate_engines["torch alone"] = Child(ROOT, "torch", method="amdnet")
+        if "fast" in engines:
+            annotate_engines["fast alone"] = engines["fast"]._replace(method="amdnet")
     names = list(engines)
     print(f"baseline {base}, current {ROOT}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache"
-        subprocess.run([sys.executable, "-c", "from workbench.model import MotionStream, load_default_model; "
-                        "MotionStream(load_default_model()[0], runtime='onnxruntime')"],
-                       cwd=ROOT, env=_child_env(ROOT, cache), check=True, capture_output=True)
+        for child in engines.values():  # the graph cache, warmed for every ONNX Runtime child
+            if child.runtime == "onnxruntime":
+                subprocess.run([sys.executable, "-c", "import sys; from workbench.model import "
+                                "MotionStream, weights_path, load_checkpoint; MotionStream("
+                                "load_checkpoint(weights_path(sys.argv[1]))[0], runtime='onnxruntime')",
+                                child.weights], cwd=ROOT, env=_child_env(ROOT, cache), check=True,
+                               capture_output=True)
         if not args.skip_model:
             runs = {name: [] for name in names}
             for _ in range(args.rounds):
                 for name in runs:
-                    tree = base if name == "baseline" else ROOT
-                    runs[name].append(_step(tree, engines[name], args, cache))
+                    runs[name].append(_step(engines[name], args, cache))
             med = {n: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for n, rs in runs.items()}
             ref = med["baseline"]["step"]
             clock = "thread CPU time" if args.cpu_clock else "wall time"
@@ -155,16 +197,17 @@ def main() -> None:
             for n, m in med.items():
                 both = m["voxelise"] + m["vfe"]
                 stages = (f"{m['voxelise']:9.1f} {m['vfe']:7.1f} {m['convs']:10.1f} {both:13.1f} "
-                          f"{both - m['convs']:15.1f}") if n in ("baseline", "torch") else "  (inside the graph)"
+                          f"{both - m['convs']:15.1f}") if engines[n].runtime in ("baseline", "torch") \
+                    else "  (inside the graph)"
                 print(f"{n:12s} {m['step']:8.1f} {ref / m['step']:6.2f}x {stages}")
         if not args.skip_annotate:
-            walls = {name: [] for name in names}
+            walls = {name: [] for name in annotate_engines}
             cpus = {k: [] for k in walls}
             sweeps = 0
             for _ in range(args.annotate_rounds):
                 for name in walls:
-                    tree, runtime = (base, None) if name == "baseline" else (ROOT, engines[name])
-                    wall, cpu, sweeps = _annotate(tree, runtime, Path(tmp) / f"{name}.motion.mcap", cache)
+                    out = Path(tmp) / f"{name.replace(' ', '-')}.motion.mcap"
+                    wall, cpu, sweeps = _annotate(annotate_engines[name], out, cache)
                     walls[name].append(wall)
                     cpus[name].append(cpu)
             ref, ref_cpu = statistics.median(walls["baseline"]), statistics.median(cpus["baseline"])

@@ -168,3 +168,18 @@ def test_average_weights_command(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "junk.safetensors" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "n.safetensors").exists()
+
+
+def test_weights_name_a_shipped_network_or_a_file(tmp_path, monkeypatch):
+    """`--weights` takes a path or a shipped network's name; a file of that name here wins."""
+    from pathlib import Path
+
+    from workbench.model import SHIPPED_WEIGHTS, default_weights_path, weights_path
+
+    assert weights_path(None) == weights_path("default") == default_weights_path()
+    fast = weights_path("fast")
+    assert fast.parent == default_weights_path().parent and fast.name == SHIPPED_WEIGHTS["fast"]
+    monkeypatch.chdir(tmp_path)
+    assert weights_path("runs/a.safetensors") == Path("runs/a.safetensors")
+    (tmp_path / "fast").write_bytes(b"")
+    assert weights_path("fast") == Path("fast")

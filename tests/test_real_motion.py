@@ -30,11 +30,11 @@ def _without_tf(src: Path, out: Path) -> Path:
     return copy_without_topics(src, out, ("/tf", "/tf_static"))
 
 
-def _annotated(log: Path, out: Path):
+def _annotated(log: Path, out: Path, weights: str | None = None):
     frames = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        summary = annotate_log(log, out, config=AnnotateConfig(torch_threads=1),
+        summary = annotate_log(log, out, config=AnnotateConfig(torch_threads=1), weights=weights,
                                on_frame=lambda s, f: frames.append((s, f)))
     return summary, frames, [str(w.message) for w in caught]
 
@@ -58,6 +58,13 @@ def test_kitti_with_its_logged_poses_publishes_the_mover_and_little_else(kitti, 
     """The logged poses disagree with the scans (~1.1 m/s): flagged, refined, and the street static."""
     summary, frames, _ = _annotated(kitti, tmp_path / "out.mcap")
     assert summary.pose_health["mode"] == "refine" and summary.pose_health["suspect"]
+    assert len(frames) == 6
+    _check_published(frames)
+
+
+def test_the_fast_network_publishes_the_kitti_mover_and_little_else(kitti, tmp_path):
+    """The shipped fast network (`--weights fast`) under the same limits as the default one."""
+    summary, frames, _ = _annotated(kitti, tmp_path / "out.mcap", weights="fast")
     assert len(frames) == 6
     _check_published(frames)
 

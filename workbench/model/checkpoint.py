@@ -82,7 +82,8 @@ def _canonicalise_header(path: Path) -> None:
 
 def _read(path: Path, device: str) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
     if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path}")
+        raise CheckpointError(f"checkpoint not found: {path} (a file, or a shipped network's "
+                              f"name: {', '.join(SHIPPED_WEIGHTS)})")
     try:
         with safe_open(str(path), framework="pt", device=str(device)) as f:
             meta = dict(f.metadata() or {})
