@@ -1,10 +1,11 @@
 """The exported graph against the torch step on real sweeps: KITTI odometry 00 and Argoverse 2.
 
     .venv/bin/python bench/export_check.py [--data ../shared/data] [--keep DIR] [--threads 2]
+        [--weights default|fast|CKPT]
 
 Imports the two samples with `workbench import kitti` / `workbench import av2` (into a temp
 folder, or `--keep`), then streams every sweep through `MotionStream` twice, with the shipped
-weights: the torch runtime and `--runtime onnxruntime` (the exported graph, warp included; the
+weights (`--weights`: another shipped network or a checkpoint): the torch runtime and `--runtime onnxruntime` (the exported graph, warp included; the
 log's poses, annotate's model inputs). Prints, per log and sweep, the largest absolute
 difference of the hidden state, the raw velocity (m/s) and the dynamic probability, with the
 largest values for scale, and checks them against the documented tolerance (docs/export.md):
@@ -25,7 +26,7 @@ import torch
 
 from readers import open_log
 from workbench.inputs import InputAdapter
-from workbench.model import MotionStream, Runtime, default_weights_path, load_checkpoint
+from workbench.model import MotionStream, Runtime, load_checkpoint, weights_path
 
 ATOL = RTOL = 1e-4
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -74,13 +75,14 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--keep", type=Path, default=None, help="folder for the imported logs")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--weights", default="default", help="a shipped network or a checkpoint")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work = args.keep or Path(tempfile.mkdtemp(prefix="export-check-"))
     work.mkdir(parents=True, exist_ok=True)
     logs = [_import("kitti", args.data / "kitti-odometry-00", work / "kitti00.mcap", ["-s", "00"]),
             _import("av2", args.data / "av2-sample" / "7fab2350", work / "av2-7fab2350.mcap", [])]
-    model, _ = load_checkpoint(default_weights_path())
+    model, _ = load_checkpoint(weights_path(args.weights))
     results = [check(log, model) for log in logs]
     print(f"\ntolerance |onnx - torch| <= {ATOL:g} + {RTOL:g} |torch|: "
           f"{'every sweep within' if all(results) else 'NOT within on some sweep'}")

@@ -116,3 +116,24 @@ def test_cli_trains_a_student_of_a_given_layout(tiny_log, teacher, tmp_path) -> 
     assert bad.exit_code == 2 and "state_stride must be 1 or 2" in bad.output
     typo = CliRunner().invoke(app, args[:-14] + ["--out", str(tmp_path / "y"), "--set", "widht=3"])
     assert typo.exit_code == 2 and "unknown ModelConfig keys" in typo.output
+
+
+def test_a_student_keeps_its_teachers_inputs(tiny_log, tmp_path) -> None:
+    """`--teacher` without --set for them: the student reads its teacher's inputs (here 8-bit
+    intensities and a smaller grid), with only the --set fields changed."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    torch.manual_seed(1)
+    teacher = save_checkpoint(tmp_path / "t.safetensors", AMDNet(ModelConfig(
+        intensity_scale=255.0, backbone_width=16, fpn_channels=16, **WIDTHS)))
+    done = CliRunner().invoke(app, ["train", str(tiny_log), "--batch", "1", "--sweeps", "2",
+                                    "--crop-m", "8", "--steps", "1", "--quiet", "--out",
+                                    str(tmp_path / "run"), "--teacher", str(teacher),
+                                    "--set", "state_stride=2", "--set", "backbone_width=8"])
+    assert done.exit_code == 0, done.output
+    student, _ = load_checkpoint(tmp_path / "run" / "final.safetensors")
+    c = student.config
+    assert (c.intensity_scale, c.grid, c.vfe_channels) == (255.0, GRID, (8, 8))
+    assert (c.state_stride, c.backbone_width, c.fpn_channels) == (2, 8, 16)

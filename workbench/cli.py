@@ -310,14 +310,15 @@ def train_cmd(
         help="Comma-separated box classes that are labels (others are unlabelled: ignored when "
              "they move, static otherwise). Add parked_car for the simulator's parked cars."),
     teacher: Optional[Path] = typer.Option(
-        None, "--teacher", help="Distil from this checkpoint: its grids are a second target on "
-                                "every cell (give it again with --resume)."),
+        None, "--teacher", help="Distil from this checkpoint (or a shipped network): its grids are "
+                                "a second target on every cell; a new run's network is the "
+                                "teacher's but for --set (give it again with --resume)."),
     distill_weight: float = typer.Option(
         1.0, "--distill-weight", help="With --teacher: weight of the distillation loss."),
     model_set: list[str] = typer.Option(
         [], "--set", metavar="FIELD=VALUE",
         help="A new run's network: a ModelConfig field, e.g. --set state_stride=2 (repeatable; "
-             "JSON values)."),
+             "JSON values); the others are the defaults, or the --teacher's."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Train AMDNet (lean AMDNet-RNN config) on MCAP logs; resumable, writes a loss log.
@@ -361,16 +362,19 @@ def train_cmd(
         overrides[field_name.strip()] = tuple(parsed) if isinstance(parsed, list) else parsed
     if intensity_scale is not None:
         overrides["intensity_scale"] = intensity_scale
+    from workbench.model import load_checkpoint, weights_path
+
     if init is not None:
         model_config = None  # the checkpoint's
         if overrides:
             raise typer.BadParameter("--set and --intensity-scale come from the --init checkpoint")
     else:
+        # A student is its teacher's network (inputs, grid, threshold, widths) but for --set.
+        base = {} if teacher is None else load_checkpoint(weights_path(teacher))[0].config.to_dict()
         try:
-            model_config = ModelConfig.from_dict(overrides)
+            model_config = ModelConfig.from_dict({**base, **overrides})
         except ConfigError as e:
             raise typer.BadParameter(str(e), param_hint="--set") from e
-    from workbench.model import weights_path
 
     r = train(config, logs, out, model_config=model_config, resume=resume, progress=not quiet,
               init_weights=None if init is None else weights_path(init),
