@@ -37,7 +37,7 @@ def test_annotate_runs_the_fast_network_and_records_it(tmp_path) -> None:
                                     "--end", "2.0", "--json", "--threads", "1"])
     assert done.exit_code == 0, done.output
     summary = json.loads(done.output[done.output.index("{"):])
-    assert summary["sweeps"] >= 6
+    assert summary["sweeps"] >= 6 and summary["network"] == "amdnet_rnn_fast.safetensors"
 
     from mcap.reader import make_reader
 

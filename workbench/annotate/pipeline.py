@@ -101,6 +101,7 @@ class AnnotateSummary:
     copied_attachments: int = 0
     copied_metadata: int = 0
     method: str = ""
+    network: str = ""  # the checkpoint's file name ("" for rigid: no network)
     pose_health: dict = field(default_factory=dict)
     pose_health_text: str = ""
     health_ok: bool = True
@@ -290,6 +291,7 @@ def annotate_log(
             _close_recorder(recorder, ok, output_path)
     summary.tracks = len(after.track_ids)
     summary.method = method.value
+    summary.network = weights_path.name if method.uses_network else ""
     summary.pose_health = egomotion.health.to_dict()
     summary.pose_health_text = egomotion.health.describe()
     sk = log.skipped

@@ -44,7 +44,8 @@ def print_annotate_summary(summary) -> None:
                             f"{summary.seconds:.1f} s)")
     table.add_row("moving objects", f"{summary.moving_objects} over all frames, "
                                     f"{summary.tracks} tracks")
-    table.add_row("method", summary.method)
+    table.add_row("method", f"{summary.method}, network {summary.network}" if summary.network
+                  else summary.method)
     if summary.pose_health_text:
         suspect = summary.pose_health.get("suspect")
         text = escape(summary.pose_health_text)
