@@ -5,8 +5,9 @@
 
 Imports the two samples with `workbench import kitti` / `workbench import av2` (into a temp
 folder, or `--keep`), then streams every sweep through `MotionStream` twice, with the shipped
-weights (`--weights`: another shipped network or a checkpoint): the torch runtime and `--runtime onnxruntime` (the exported graph, warp included; the
-log's poses, annotate's model inputs). Prints, per log and sweep, the largest absolute
+weights (`--weights`: another shipped network or a checkpoint): the torch runtime and
+`--runtime onnxruntime` (the exported graph, warp included; the log's poses, annotate's model
+inputs). Prints, per log and sweep, the largest absolute
 difference of the hidden state, the raw velocity (m/s) and the dynamic probability, with the
 largest values for scale, and checks them against the documented tolerance (docs/export.md):
 |a - b| <= 1e-4 + 1e-4 |b| elementwise. The first sweep of each log has no earlier state; the

@@ -63,3 +63,14 @@ def test_the_fast_network_runs_on_onnx_runtime(tmp_path) -> None:
     done = CliRunner().invoke(app, ["annotate", str(DEMO), "-o", str(out), "--weights", "fast",
                                     "--runtime", "onnxruntime", "--end", "2.0", "--threads", "1"])
     assert done.exit_code == 0, done.output
+
+
+def test_export_of_a_shipped_network_writes_here_not_into_the_package(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("onnxscript")
+    monkeypatch.chdir(tmp_path)
+    package = weights_path("fast").parent
+    before = set(package.iterdir())
+    done = CliRunner().invoke(app, ["export", "fast", "--format", "onnx"])
+    assert done.exit_code == 0, done.output
+    assert (tmp_path / "amdnet_rnn_fast.onnx").is_file()
+    assert set(package.iterdir()) == before

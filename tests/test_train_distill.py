@@ -74,18 +74,55 @@ def test_a_student_starts_from_the_teacher_where_the_shapes_match(teacher) -> No
 
 
 def test_training_with_a_teacher(tiny_log, teacher, tmp_path) -> None:
-    """Two steps of a fast student: the loss log has the distillation terms, the checkpoint
-    names its teacher, and the student began from the teacher's encoder."""
-    cfg = TrainConfig(steps=2, batch_size=1, crop_m=8.0, checkpoint_every_steps=100, seed=1,
-                      num_threads=1, loss_sweeps=2, distill_weight=1.0,
-                      cache_dir=str(tmp_path / "cache"))
-    r = train(cfg, [tiny_log], tmp_path / "run", model_config=_student_config(), progress=False,
-              teacher_weights=teacher)
+    """Two steps of a fast student on batches of 2: the loss log has the distillation terms, the
+    checkpoint names its teacher and which tensors began as the teacher's; at step 0 those are
+    the teacher's own."""
+    kw = dict(batch_size=2, crop_m=8.0, checkpoint_every_steps=100, seed=1, num_threads=1,
+              loss_sweeps=2, distill_weight=1.0, cache_dir=str(tmp_path / "cache"))
+    r = train(TrainConfig(steps=2, **kw), [tiny_log], tmp_path / "run",
+              model_config=_student_config(), progress=False, teacher_weights=teacher)
     assert all({"kd_vel", "kd_seg"} <= set(h) for h in r.history)
     assert all(h["kd_seg"] > 0 for h in r.history)
     model, meta = load_checkpoint(r.final_checkpoint)
     assert model.config.state_stride == 2 and meta["teacher_weights"] == teacher.name
     assert json.loads(meta["train_config"])["distill_weight"] == 1.0
+    record = json.loads(meta["from_teacher"])
+    assert "backbone.layer1.0.conv1.weight" in record["fresh"] and record["copied"] > 10
+    start = train(TrainConfig(steps=0, **kw), [tiny_log], tmp_path / "start",
+                  model_config=_student_config(), progress=False, teacher_weights=teacher)
+    at_start, theirs = load_checkpoint(start.final_checkpoint)[0], load_checkpoint(teacher)[0]
+    for k, v in at_start.state_dict().items():
+        if k.startswith(("encoder.vfe.", "cell.")):
+            assert torch.equal(v, theirs.state_dict()[k]), k
+
+
+def test_a_resumed_run_keeps_its_teacher(tiny_log, teacher, tmp_path) -> None:
+    """Resuming a distillation without its teacher, or a plain run with one, is refused."""
+    kw = dict(batch_size=1, crop_m=8.0, checkpoint_every_steps=1, seed=1, num_threads=1,
+              cache_dir=str(tmp_path / "cache"))
+    train(TrainConfig(steps=1, distill_weight=1.0, **kw), [tiny_log], tmp_path / "kd",
+          model_config=_student_config(), progress=False, teacher_weights=teacher)
+    with pytest.raises(ConfigError, match="trained with teacher teacher.safetensors"):
+        train(TrainConfig(steps=2, **kw), [tiny_log], tmp_path / "kd", resume=True,
+              model_config=_student_config(), progress=False)
+    r = train(TrainConfig(steps=2, distill_weight=1.0, **kw), [tiny_log], tmp_path / "kd",
+              resume=True, model_config=_student_config(), progress=False,
+              teacher_weights=teacher)
+    assert r.steps == 2 and r.resumed_from == 1
+    train(TrainConfig(steps=1, **kw), [tiny_log], tmp_path / "plain",
+          model_config=_student_config(), progress=False)
+    with pytest.raises(ConfigError, match="trained with teacher none"):
+        train(TrainConfig(steps=2, distill_weight=1.0, **kw), [tiny_log], tmp_path / "plain",
+              resume=True, model_config=_student_config(), progress=False,
+              teacher_weights=teacher)
+
+
+def test_a_teacher_must_read_the_students_inputs(tiny_log, teacher, tmp_path) -> None:
+    cfg = TrainConfig(steps=1, batch_size=1, crop_m=8.0, distill_weight=1.0)
+    other = ModelConfig(state_stride=2, point_features=("x", "y", "z"), **WIDTHS)
+    with pytest.raises(ConfigError, match="same inputs"):
+        train(cfg, [tiny_log], tmp_path / "run", model_config=other, progress=False,
+              teacher_weights=teacher)
 
 
 def test_half_a_distillation_setup_is_refused(tiny_log, teacher, tmp_path) -> None:
@@ -116,6 +153,13 @@ def test_cli_trains_a_student_of_a_given_layout(tiny_log, teacher, tmp_path) -> 
     assert bad.exit_code == 2 and "state_stride must be 1 or 2" in bad.output
     typo = CliRunner().invoke(app, args[:-14] + ["--out", str(tmp_path / "y"), "--set", "widht=3"])
     assert typo.exit_code == 2 and "unknown ModelConfig keys" in typo.output
+    for bad_value, said in (("state_stride=2.0", "state_stride must be 1 or 2"),
+                            ("vfe_channels=8", "vfe_channels must be a list"),
+                            ("point_features=x,y,z", "point_features must be a list"),
+                            ("bev_channels=[8]", "invalid ModelConfig")):
+        wrong = CliRunner().invoke(app, args[:-14] + ["--out", str(tmp_path / "z"), "--set",
+                                                      bad_value])
+        assert wrong.exit_code == 2 and said in wrong.output, (bad_value, wrong.output)
 
 
 def test_a_student_keeps_its_teachers_inputs(tiny_log, tmp_path) -> None:
@@ -137,3 +181,10 @@ def test_a_student_keeps_its_teachers_inputs(tiny_log, tmp_path) -> None:
     c = student.config
     assert (c.intensity_scale, c.grid, c.vfe_channels) == (255.0, GRID, (8, 8))
     assert (c.state_stride, c.backbone_width, c.fpn_channels) == (2, 8, 16)
+
+
+def test_a_crop_the_fast_layout_cannot_halve_is_refused_up_front(tiny_log, tmp_path) -> None:
+    cfg = TrainConfig(steps=1, batch_size=1, crop_m=8.2)  # 41 cells
+    with pytest.raises(ConfigError, match="41 cells.*multiple of 2"):
+        train(cfg, [tiny_log], tmp_path / "run", model_config=_student_config(), progress=False)
+    assert not (tmp_path / "run").exists()

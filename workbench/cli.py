@@ -362,17 +362,18 @@ def train_cmd(
         overrides[field_name.strip()] = tuple(parsed) if isinstance(parsed, list) else parsed
     if intensity_scale is not None:
         overrides["intensity_scale"] = intensity_scale
-    from workbench.model import load_checkpoint, weights_path
+    from workbench.model import weights_path
 
     if init is not None:
         model_config = None  # the checkpoint's
         if overrides:
             raise typer.BadParameter("--set and --intensity-scale come from the --init checkpoint")
     else:
-        # A student is its teacher's network (inputs, grid, threshold, widths) but for --set.
-        base = {} if teacher is None else load_checkpoint(weights_path(teacher))[0].config.to_dict()
-        try:
-            model_config = ModelConfig.from_dict({**base, **overrides})
+        from workbench.train.distill import student_config
+
+        try:  # a student is its teacher's network but for --set
+            model_config = student_config(None if teacher is None else weights_path(teacher),
+                                          overrides)
         except ConfigError as e:
             raise typer.BadParameter(str(e), param_hint="--set") from e
 

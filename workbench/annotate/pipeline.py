@@ -205,7 +205,7 @@ def annotate_log(
     if method.uses_network:  # `rigid` runs without torch
         from workbench.model import MotionStream, Variant
 
-        model, weights_path, sha = _load_model(weights, config.device, model)
+        model, checkpoint, sha = _load_model(weights, config.device, model)
     if method.uses_network and config.no_ego_motion and model.config.variant is not Variant.NO_ODO:
         warnings.warn(f"--no-ego-motion with a {model.config.variant.value} model: every sweep "
                       f"gets an identity pose, so the model sees the ego's own motion as motion "
@@ -272,7 +272,7 @@ def annotate_log(
                 "tool_version": __version__,
                 "method": method.value,
                 "model": model.config.variant.value if method.uses_network else "",
-                "checkpoint": str(weights_path.name) if method.uses_network else "",
+                "checkpoint": str(checkpoint.name) if method.uses_network else "",
                 "checkpoint_sha256": sha if method.uses_network else "",
                 "model_config": json.dumps(model.config.to_dict()) if method.uses_network else "",
                 "pose_health": json.dumps(egomotion.health.to_dict()),
@@ -291,7 +291,7 @@ def annotate_log(
             _close_recorder(recorder, ok, output_path)
     summary.tracks = len(after.track_ids)
     summary.method = method.value
-    summary.network = weights_path.name if method.uses_network else ""
+    summary.network = checkpoint.name if method.uses_network else ""
     summary.pose_health = egomotion.health.to_dict()
     summary.pose_health_text = egomotion.health.describe()
     sk = log.skipped

@@ -57,9 +57,9 @@ def resolve_weights(weights: str | Path | None) -> tuple[str, str]:
     from workbench.model import checkpoint_sha256, load_checkpoint, weights_path
     from workbench.model.checkpoint import load_default_model
 
-    if weights is None:
-        load_default_model()  # CheckpointError saying what to do when not installed
     path = weights_path(weights)
+    if weights is None and not path.is_file():
+        load_default_model()  # CheckpointError saying what to do when not installed
     load_checkpoint(path)
     return str(path.resolve()), checkpoint_sha256(path)
 

@@ -204,7 +204,8 @@ def checkpoint_sha256(path: str | Path) -> str:
 
 # The networks shipped in `workbench/weights/`, by the name `--weights` takes for them.
 # default: the paper's layout (state on the 0.2 m cells); fast: its distilled student with the
-# state on 0.4 m cells and a backbone half as wide (`ModelConfig.state_stride`), ~2x cheaper.
+# state on 0.4 m cells and a backbone half as wide (`ModelConfig.state_stride`): a quarter of
+# the convolution work, a step 2.3x faster on a 2-core CPU (docs/RESULTS.md).
 SHIPPED_WEIGHTS = {"default": "amdnet_rnn.safetensors", "fast": "amdnet_rnn_fast.safetensors"}
 
 
@@ -223,7 +224,7 @@ def weights_path(weights: str | Path | None) -> Path:
     if weights is None:
         return default_weights_path()
     path = Path(weights)
-    if str(weights) in SHIPPED_WEIGHTS and not path.exists():
+    if str(weights) in SHIPPED_WEIGHTS and not path.is_file():
         return _shipped(str(weights))
     return path
 

@@ -96,7 +96,7 @@ class ModelConfig:
             raise ConfigError(f"num_sweeps must be >= 1, got {self.num_sweeps}")
         if not 0.0 < self.seg_threshold < 1.0:
             raise ConfigError(f"seg_threshold must be in (0, 1), got {self.seg_threshold}")
-        if self.state_stride not in (1, 2):
+        if type(self.state_stride) is not int or self.state_stride not in (1, 2):
             raise ConfigError(f"state_stride must be 1 or 2, got {self.state_stride!r}")
         if self.state_stride == 2 and not self.variant.is_recurrent:
             raise ConfigError(f"state_stride 2 is for the recurrent variants, got {self.variant.value}")
@@ -153,5 +153,10 @@ class ModelConfig:
             raise ConfigError(f"invalid ModelConfig: {e}") from e
         for key in ("point_features", "vfe_channels"):
             if key in kw:
+                if isinstance(kw[key], (str, bytes)) or not hasattr(kw[key], "__iter__"):
+                    raise ConfigError(f"{key} must be a list, got {kw[key]!r}")
                 kw[key] = tuple(kw[key])
-        return cls(**kw)
+        try:
+            return cls(**kw)
+        except TypeError as e:  # a wrong type for a field, e.g. a number for a list
+            raise ConfigError(f"invalid ModelConfig: {e}") from e

@@ -66,8 +66,9 @@ class StreamingStep(nn.Module):
     `forward(point_features, point_voxel, voxel_slot, column_cell, hidden_prev, curr_from_prev)`
     -> (hidden (1, C_h, h, w), velocity (1, 2, H, W) raw m/s, seg_logit (1, 1, H, W)), H x W the
     grid's cells and h x w the state's (`ModelConfig.state_grid`: the same, or half at
-    `state_stride` 2). `hidden_prev` (1, C_h, h, w) float32 is the previous step's `hidden` (zeros for a sequence's
-    first sweep: the warp of zeros is zeros, so this equals the stream's fresh state);
+    `state_stride` 2). `hidden_prev` (1, C_h, h, w) float32 is the previous step's `hidden`
+    (zeros for a sequence's first sweep: the warp of zeros is zeros, so this equals the stream's
+    fresh state);
     `curr_from_prev` (1, 4, 4) float64 is `workbench.grid.curr_from_prev` of the two poses
     (any matrix, e.g. the identity, with a zero state).
     """

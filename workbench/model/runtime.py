@@ -73,8 +73,9 @@ class OnnxStep:
     """AMDNet-RNN's streaming step in ONNX Runtime (CPU), with the torch step's inputs and outputs.
 
     `step(voxels, hidden_prev, curr_from_prev)`: a batch-1 `Voxels`, the previous hidden state
-    (1, C_h, H, W) or None (a fresh state), the (1, 4, 4) float64 `curr_from_prev` or None ->
-    (hidden (1, C_h, H, W), AMDNetOutput), torch tensors on the CPU.
+    (1, C_h, h, w) on the state's cells (`ModelConfig.state_grid`) or None (a fresh state), the
+    (1, 4, 4) float64 `curr_from_prev` or None -> (hidden (1, C_h, h, w), AMDNetOutput), torch
+    tensors on the CPU.
     `threads`: ONNX Runtime's intra-op threads (default: torch's current thread count).
     `graph`: an ONNX file with the exported step's inputs and outputs (e.g. a quantised copy) to
     run instead of the cached export of `model`.

@@ -20,21 +20,35 @@ recurrent cell and the heads' last layers of a leaner config carry over as they 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 import torch.nn.functional as F
 
-__all__ = ["DistillParts", "distill_loss", "init_from_teacher", "load_teacher"]
+if TYPE_CHECKING:
+    from workbench.model import AMDNet, AMDNetOutput
+
+__all__ = ["DistillParts", "distill_loss", "init_from_teacher", "load_teacher", "student_config"]
 
 
 class DistillParts(NamedTuple):
+    """Scalar parts of the distillation loss: `total = vel + seg_weight * seg`."""
+
     total: torch.Tensor
     vel: torch.Tensor
     seg: torch.Tensor
 
 
-def load_teacher(path: str | Path, device: torch.device):
+def student_config(teacher: str | Path | None, overrides: dict):
+    """The `ModelConfig` of a new student: the teacher checkpoint's (its inputs, grid, threshold
+    and widths; the defaults without a teacher) with the `overrides` fields replaced."""
+    from workbench.model import ModelConfig, load_checkpoint
+
+    base = {} if teacher is None else load_checkpoint(teacher)[0].config.to_dict()
+    return ModelConfig.from_dict({**base, **overrides})
+
+
+def load_teacher(path: str | Path, device: torch.device) -> "AMDNet":
     """The frozen, eval-mode teacher network of checkpoint `path`, on `device`."""
     from workbench.model import load_checkpoint
 
@@ -56,12 +70,16 @@ def init_from_teacher(student: torch.nn.Module, teacher: torch.nn.Module) -> lis
     return copied
 
 
-def distill_loss(student, teacher, keep: torch.Tensor, *, seg_weight: float = 100.0) -> DistillParts:
-    """`student`, `teacher`: `AMDNetOutput`s of one batch (B, 2 | 1, H, W); `keep` (B, H, W) bool,
-    the cells the labels do not ignore."""
+def distill_loss(student: "AMDNetOutput", teacher: "AMDNetOutput", keep: torch.Tensor, *,
+                 seg_weight: float = 100.0) -> DistillParts:
+    """`student`, `teacher`: the grids of one batch, velocity (B, 2, H, W) and seg_logit
+    (B, 1, H, W); `keep` (B, H, W) bool, the cells the labels do not ignore."""
     if student.velocity.shape != teacher.velocity.shape:
         raise ValueError(f"student and teacher grids differ: {tuple(student.velocity.shape)} "
                          f"against {tuple(teacher.velocity.shape)}")
+    B, _, H, W = student.velocity.shape
+    if keep.shape != (B, H, W):
+        raise ValueError(f"keep must be ({B}, {H}, {W}), got {tuple(keep.shape)}")
     p_teacher = torch.sigmoid(teacher.seg_logit[:, 0]).detach()  # (B, H, W)
     per_cell = F.smooth_l1_loss(student.velocity, teacher.velocity.detach(),
                                 reduction="none").sum(dim=1)  # (B, H, W)

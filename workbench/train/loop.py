@@ -290,7 +290,14 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
         raise OutputExistsError(f"{out_dir} already holds a run (step {state.step}); pass "
                                 "resume=True (--resume) to continue it or choose another folder")
     if state is not None or init_weights is not None:
-        model, _ = load_checkpoint(state.model if state is not None else init_weights)
+        model, start_meta = load_checkpoint(state.model if state is not None else init_weights)
+        if state is not None:  # a resumed run distils from the teacher it began with, or none
+            began = start_meta.get("teacher_weights")
+            asked = None if teacher_weights is None else teacher_weights.name
+            if began != asked:
+                raise ConfigError(f"{out_dir} was trained with teacher {began or 'none'}; resume "
+                                  f"it with {'--teacher ' + began if began else 'no --teacher'}"
+                                  f", not {'--teacher ' + asked if asked else 'none'}")
         if model_config is not None and model_config != model.config:
             ours, theirs = model_config.to_dict(), model.config.to_dict()
             diff = {k: (theirs[k], ours[k]) for k in ours if ours[k] != theirs[k]}
@@ -300,18 +307,23 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
     else:
         torch.manual_seed(config.seed)  # the initial weights are part of the run's seed
         model = AMDNet(model_config or ModelConfig())
-    teacher = None
+    teacher, from_teacher = None, None
     if teacher_weights is not None:
-        from workbench.train.distill import init_from_teacher, load_teacher
-
         from workbench.model.inference import optimize_for_inference
+        from workbench.train.distill import distill_loss, init_from_teacher, load_teacher
 
         teacher = load_teacher(teacher_weights, device)
         model.config.check_grid(teacher.config.grid)
+        if teacher.config.point_features != model.config.point_features:
+            raise ConfigError(f"the teacher reads {teacher.config.point_features}, the network "
+                              f"{model.config.point_features}: a teacher needs the same inputs")
         if state is None and init_weights is None:
-            init_from_teacher(model, teacher)
+            copied = init_from_teacher(model, teacher)
+            fresh = sorted(set(model.state_dict()) - set(copied))
+            from_teacher = json.dumps({"copied": len(copied), "fresh": fresh})
         teacher = optimize_for_inference(teacher)  # the same outputs, folded and faster
     model_config = model.config
+    _check_crop(config, model_config)
     if config.loss_sweeps > 1 and not model_config.variant.is_recurrent:
         raise ConfigError(f"loss_sweeps={config.loss_sweeps} needs a recurrent variant, got "
                           f"{model_config.variant.value}")
@@ -342,6 +354,8 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
         meta["init_weights"] = init_weights.name
     if teacher_weights is not None:
         meta["teacher_weights"] = teacher_weights.name
+    if from_teacher is not None:  # which tensors began as the teacher's, which from scratch
+        meta["from_teacher"] = from_teacher
     history: list[dict] = []
     t0 = time.perf_counter()
     with _progress(progress, start, config.steps) as advance, open(log_path, "a") as log_file:
@@ -358,8 +372,6 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
                     background_weight=config.background_velocity_weight)
             rec_extra = {}
             if teacher is not None:
-                from workbench.train.distill import distill_loss
-
                 with torch.no_grad():
                     teacher_out = _forward(teacher, batch)
                 kd = distill_loss(out, teacher_out, ~batch.labels.ignore.bool(),
@@ -392,6 +404,17 @@ def _train(config: TrainConfig, logs: list[Path], out_dir: Path, model_config, r
         steps=final_step, final_checkpoint=final, loss_log=log_path,
         last_loss=history[-1]["loss"] if history else float("nan"), seconds=seconds,
         seconds_per_step=seconds / n if n else float("nan"), resumed_from=start, history=history)
+
+
+def _check_crop(config: TrainConfig, model_config) -> None:
+    """A network whose state is on coarser cells needs crops of a multiple of its stride."""
+    g, stride = model_config.grid, model_config.state_stride
+    cropped = config.crop_m <= min(g.x_max_m - g.x_min_m, g.y_max_m - g.y_min_m)  # choose_crop
+    cells = round(config.crop_m / g.cell_m)
+    if cropped and cells % stride:
+        raise ConfigError(f"crop_m {config.crop_m} m is {cells} cells; a network with "
+                          f"state_stride {stride} needs a multiple of {stride} cells (e.g. "
+                          f"{(cells + 1) * g.cell_m:g} m)")
 
 
 def _forward(model, batch: Batch):
