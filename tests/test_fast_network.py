@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -57,12 +58,27 @@ def test_a_missing_network_name_says_what_exists(tmp_path) -> None:
     assert not (tmp_path / "x.mcap").exists()
 
 
-def test_the_fast_network_runs_on_onnx_runtime(tmp_path) -> None:
+def test_the_fast_network_on_onnx_runtime_publishes_what_torch_does(tmp_path) -> None:
+    """The demo log's first 2 s, the network alone: the same sweeps, grids within 1e-4."""
     pytest.importorskip("onnxruntime")
-    out = tmp_path / "demo.motion.mcap"
-    done = CliRunner().invoke(app, ["annotate", str(DEMO), "-o", str(out), "--weights", "fast",
-                                    "--runtime", "onnxruntime", "--end", "2.0", "--threads", "1"])
-    assert done.exit_code == 0, done.output
+    from workbench.annotate import AnnotateConfig, annotate_log
+    from workbench.methods import Method
+    from workbench.model import Runtime
+
+    frames = {}
+    for runtime in Runtime:
+        got = []
+        config = AnnotateConfig(method=Method.AMDNET, runtime=runtime, end_s=2.0, torch_threads=1)
+        annotate_log(DEMO, tmp_path / f"{runtime.value}.motion.mcap", config=config,
+                     weights="fast", on_frame=lambda s, f: got.append(f))
+        frames[runtime] = got
+    a, b = frames[Runtime.TORCH], frames[Runtime.ONNXRUNTIME]
+    assert len(a) == len(b) >= 6
+    assert max(float(np.abs(f.velocity).max()) for f in a) > 1.0  # something moves in it
+    for fa, fb in zip(a, b):
+        np.testing.assert_allclose(fb.dynamic_prob, fa.dynamic_prob, atol=1e-4)
+        sure = np.abs(fa.dynamic_prob - 0.5) > 1e-3
+        np.testing.assert_allclose(fb.velocity[:, sure], fa.velocity[:, sure], atol=1e-4, rtol=1e-4)
 
 
 def test_export_of_a_shipped_network_writes_here_not_into_the_package(tmp_path, monkeypatch) -> None:
