@@ -19,7 +19,8 @@ as bench/bench_model.py times them (it includes the two 3x3 convs, timed alone t
 points-to-BEV part is `VFE - 3x3 convs`). Annotate: wall time of the whole
 `workbench annotate examples/demo.mcap` process (start-up, imports and model load included) at
 the CLI's defaults; sweeps/s = sweeps / wall, and sweeps per core-hour from the process's CPU
-time (user + sys, all threads). The graph cache is warmed once before timing. `--int8 FILE` adds
+time (user + sys, all threads). The graph caches (the ONNX export, the torch runtime's traced
+step) are warmed once before timing: a first run on a machine traces for ~0.3 s more. `--int8 FILE` adds
 the int8 graph of `workbench export --int8` (onnxruntime) as a fourth child. `--cpu-clock`
 times the model step in thread CPU time at `--threads 1`, which other jobs do not inflate.
 """
@@ -175,13 +176,18 @@ def main() -> None:
     print(f"baseline {base}, current {ROOT}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache"
-        for child in engines.values():  # the graph cache, warmed for every ONNX Runtime child
+        for child in engines.values():  # the graph caches, warmed for every child of this tree
             if child.runtime == "onnxruntime":
                 subprocess.run([sys.executable, "-c", "import sys; from workbench.model import "
                                 "MotionStream, weights_path, load_checkpoint; MotionStream("
                                 "load_checkpoint(weights_path(sys.argv[1]))[0], runtime='onnxruntime')",
                                 child.weights], cwd=ROOT, env=_child_env(ROOT, cache), check=True,
                                capture_output=True)
+            elif child.runtime == "torch":  # the traced step's graphs (workbench.model.traced)
+                subprocess.run([sys.executable, "-m", "workbench.cli", "annotate", str(DEMO), "-o",
+                                str(Path(tmp) / "warm.mcap"), "--force", "--end", "1.5",
+                                "--weights", child.weights], cwd=ROOT,
+                               env=_child_env(ROOT, cache), check=True, capture_output=True)
         if not args.skip_model:
             runs = {name: [] for name in names}
             for _ in range(args.rounds):

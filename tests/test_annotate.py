@@ -30,7 +30,8 @@ from tests.model_helpers import small_model
 from workbench import cli
 from workbench.annotate import AnnotateConfig, annotate_log
 from workbench.errors import NotMcapError, OutputExistsError, SourceNotFoundError
-from workbench.model import AMDNet, checkpoint_sha256, default_weights_path, save_checkpoint
+from workbench.model import (AMDNet, MotionStream, checkpoint_sha256, default_weights_path,
+                             save_checkpoint)
 from workbench.methods import Method
 from workbench.odometry import EgoMotionConfig, PoseMode
 from workbench.annotate.outputs import Encoding
@@ -513,15 +514,15 @@ def test_failure_mid_way_leaves_no_file(tmp_path, monkeypatch):
     src = _drive_log(tmp_path / "in.mcap", n_sweeps=5)
     weights = _checkpoint(tmp_path)
     calls = []
-    decode = AMDNet.decode
+    run = MotionStream._run
 
     def failing(self, *a, **kw):
         calls.append(1)
         if len(calls) == 3:
             raise RuntimeError("model exploded")
-        return decode(self, *a, **kw)
+        return run(self, *a, **kw)
 
-    monkeypatch.setattr(AMDNet, "decode", failing)
+    monkeypatch.setattr(MotionStream, "_run", failing)
     with pytest.raises(RuntimeError, match="exploded"):
         annotate_log(src, weights=weights)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap", "tiny.safetensors"]

@@ -172,7 +172,7 @@ def test_stream_keeps_a_static_world_in_place_as_the_batch_forward_does(variant)
     """MotionStream.step: a static world's earlier state lies on the current sweep, as in AMDNet.forward."""
     poses = _drive()
     clouds, model = _sweeps(poses), _model(variant)
-    stream = MotionStream(model)
+    stream = MotionStream(model, traced=False)  # the hook sees eager modules, not a graph
     fused = _fused_maps(stream.model, lambda: _stream(stream, clouds, poses))
     assert len(fused) == T - 1
     scores = _alignment(fused, poses)

@@ -215,7 +215,8 @@ def annotate_log(
     if method.uses_network:
         grid = config.grid or model.config.grid
         stream = MotionStream(model, device=config.device, grid=grid, max_gap_ns=config.max_gap_ns,
-                              runtime=config.runtime, onnx_graph=config.onnx_graph)
+                              runtime=config.runtime, onnx_graph=config.onnx_graph,
+                              graph_cache=True)
         adapter = InputAdapter(model.config.point_features)
     else:
         grid = config.grid or GridConfig()

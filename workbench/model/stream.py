@@ -16,6 +16,7 @@ from workbench.model.egomotion import warp
 from workbench.model.inference import optimize_for_inference
 from workbench.model.runtime import OnnxStep, Runtime
 from workbench.model.step import ResetReason, StepResult, reset_reason
+from workbench.model.traced import TracedStep
 
 __all__ = ["MotionStream", "ResetReason", "StepResult", "reset_reason"]
 
@@ -37,11 +38,15 @@ class MotionStream:
     `runtime=Runtime.ONNXRUNTIME` (RNN, CPU; the `onnx` extra) runs everything after the
     voxelisation as the exported graph (`export.py`) in ONNX Runtime, with the same state rules;
     `onnx_graph` runs another file with that graph's inputs and outputs (e.g. a quantised copy).
+    On the torch runtime an RNN step on the CPU runs as TorchScript graphs of the same eager code
+    (`workbench.model.traced`; the outputs bit for bit, one Python call a step; `traced=False`:
+    eagerly), traced at the first sweeps or, with `graph_cache`, loaded from the disk cache.
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
                  max_gap_ns: int = 300_000_000, optimize: bool = True,
-                 runtime: Runtime | str = Runtime.TORCH, onnx_graph: str | Path | None = None):
+                 runtime: Runtime | str = Runtime.TORCH, onnx_graph: str | Path | None = None,
+                 traced: bool = True, graph_cache: bool = False):
         # optimize: run a BN-folded, channels-last copy (`inference.optimize_for_inference`).
         self.model = (optimize_for_inference(model) if optimize else model.eval()).to(device)
         self.config = model.config
@@ -62,6 +67,11 @@ class MotionStream:
                 raise ConfigError(f"--runtime onnxruntime runs the {Variant.RNN.value} variant on "
                                   f"the CPU, got {self.config.variant.value} on {self.device}")
             self._onnx = OnnxStep(model, self.grid, graph=onnx_graph)
+        # torch, RNN on the CPU: the step as TorchScript graphs of the eager code (`traced.py`).
+        self._traced = None
+        if (traced and self.runtime is Runtime.TORCH and self.config.variant is Variant.RNN
+                and self.device.type == "cpu"):
+            self._traced = TracedStep(model, self.model, self.grid, cache=graph_cache)
         if max_gap_ns <= 0:
             raise InputError(f"max_gap_ns must be > 0, got {max_gap_ns}")
         self.max_gap_ns = int(max_gap_ns)
@@ -118,6 +128,10 @@ class MotionStream:
             cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
             self._hidden, out = self._onnx.step(voxels, self._hidden, cfp)
             return out
+        if self._traced is not None and voxels.num_voxels > 0:
+            cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
+            self._hidden, velocity, seg_logit = self._traced.step(voxels, self._hidden, cfp)
+            return AMDNetOutput(velocity, seg_logit)
         x = model.encode(voxels, 1, grid)  # (1, C, H, W)
         if variant.is_recurrent:
             cfp = None

@@ -1,0 +1,132 @@
+"""The torch runtime's RNN step as TorchScript graphs (`workbench.model.traced`): the eager
+step's outputs bit for bit, traced once and cached on disk."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import workbench.model.traced as traced
+from tests.model_helpers import poses, small_model, sweep
+from workbench.model import MotionStream, load_checkpoint, weights_path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _fresh_graphs(monkeypatch):
+    """Each test starts without this process's traced graphs."""
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
+
+
+def _sequence(T: int = 9):
+    """(points, pose, t_ns) of a drive with every case the stream knows: clouds of different
+    sizes, a pose missing (a reset), a time gap (a reset), an empty sweep and one with no point
+    inside the grid."""
+    world = poses(T)
+    out = []
+    for t in range(T):
+        pts = sweep(300 + 40 * t, seed=t)
+        pose, t_ns = world[t], t * 100_000_000
+        if t == 3:
+            pose = None
+        if t >= 6:
+            t_ns += 1_000_000_000
+        if t == 7:
+            pts = pts[:0]
+        if t == 8:
+            pts = pts + np.float32([50.0, 0.0, 0.0, 0.0])
+        out.append((pts, pose, t_ns))
+    return out
+
+
+def _same(a, b) -> bool:
+    return (np.array_equal(a.velocity, b.velocity) and np.array_equal(a.dynamic_prob, b.dynamic_prob)
+            and a.reset == b.reset and a.reset_reason == b.reset_reason and a.history == b.history)
+
+
+@pytest.mark.parametrize("kw", [{}, {"state_stride": 2}], ids=["stride1", "stride2"])
+def test_the_traced_step_equals_the_eager_one_bit_for_bit(kw):
+    model = small_model(**kw)
+    graphs, eager = MotionStream(model), MotionStream(model, traced=False)
+    assert graphs._traced is not None and eager._traced is None
+    for pts, pose, t_ns in _sequence():
+        a, b = graphs.step(pts, pose, t_ns), eager.step(pts, pose, t_ns)
+        assert _same(a, b)
+        assert (graphs._hidden is None) == (eager._hidden is None)
+        if eager._hidden is not None:
+            assert torch.equal(graphs._hidden, eager._hidden)
+    assert set(graphs._traced._graphs) == {True, False}  # first steps and later ones
+
+
+def test_the_fast_network_on_the_demo_log_traced_equals_eager():
+    from readers import open_log
+    from workbench.inputs import InputAdapter
+
+    model, _ = load_checkpoint(weights_path("fast"))
+    adapter = InputAdapter(model.config.point_features)
+    graphs, eager = MotionStream(model), MotionStream(model, traced=False)
+    for _, s in zip(range(5), open_log(ROOT / "examples" / "demo.mcap").sweeps()):
+        pts = adapter(s)
+        assert _same(graphs.step(pts, s.world_from_sensor, s.t_ns),
+                     eager.step(pts, s.world_from_sensor, s.t_ns))
+
+
+def test_graphs_are_cached_on_disk_and_loaded_without_tracing(tmp_path, monkeypatch):
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path))
+    model, seq = small_model(), _sequence(3)
+    first = MotionStream(model, graph_cache=True)
+    want = [first.step(*s) for s in seq]
+    files = sorted(p.name for p in (tmp_path / "torchscript").iterdir())
+    assert len(files) == 2 and files[0].endswith("-first.pt") and files[1].endswith("-next.pt")
+
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())  # a new process: only the disk has them
+
+    def no_trace(*a, **k):
+        raise AssertionError("traced again")
+
+    monkeypatch.setattr(traced.TracedStep, "_trace", no_trace)
+    second = MotionStream(model, graph_cache=True)
+    assert all(_same(second.step(*s), w) for s, w in zip(seq, want))
+    # Other weights are other graphs.
+    other = MotionStream(small_model(seed=1), graph_cache=True)
+    assert other._traced.key != second._traced.key
+
+
+def test_a_damaged_cache_file_is_traced_again_and_an_unwritable_cache_is_skipped(tmp_path,
+                                                                                 monkeypatch):
+    model, seq = small_model(), _sequence(3)
+    eager = MotionStream(model, traced=False)
+    want = [eager.step(*x) for x in seq]
+    assert [w.history for w in want] == [0, 1, 2]
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path))
+    stream = MotionStream(model, graph_cache=True)
+    for first in (True, False):
+        path = stream._traced.path(first)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"not a TorchScript archive")
+    assert all(_same(stream.step(*s), w) for s, w in zip(seq, want))
+    assert torch.jit.load(str(stream._traced.path(True))) is not None  # rewritten whole
+
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(blocker / "cache"))  # cannot be created
+    stream = MotionStream(model, graph_cache=True)
+    assert all(_same(stream.step(*s), w) for s, w in zip(seq, want))
+    assert not list(tmp_path.glob("**/.*.tmp"))
+
+
+def test_the_process_keeps_a_few_networks_graphs(monkeypatch):
+    monkeypatch.setattr(traced, "_KEEP", 4)
+    pts = sweep(300)
+    for seed in range(3):
+        stream = MotionStream(small_model(seed=seed))
+        for t in range(2):
+            stream.step(pts, np.eye(4), t * 100_000_000)
+    kept = list(traced._GRAPHS)
+    assert len(kept) == 4 and {k for k, _ in kept} == {stream._traced.key, kept[0][0]}
