@@ -60,7 +60,8 @@ def test_the_traced_step_equals_the_eager_one_bit_for_bit(kw):
         assert (graphs._hidden is None) == (eager._hidden is None)
         if eager._hidden is not None:
             assert torch.equal(graphs._hidden, eager._hidden)
-    assert set(graphs._traced._graphs) == {True, False}  # first steps and later ones
+    # The voxeliser, a sequence's first steps and the later ones.
+    assert set(graphs._traced._graphs) == {"voxels", "first", "next"}
 
 
 def test_the_fast_network_on_the_demo_log_traced_equals_eager():
@@ -81,8 +82,8 @@ def test_graphs_are_cached_on_disk_and_loaded_without_tracing(tmp_path, monkeypa
     model, seq = small_model(), _sequence(3)
     first = MotionStream(model, graph_cache=True)
     want = [first.step(*s) for s in seq]
-    files = sorted(p.name for p in (tmp_path / "torchscript").iterdir())
-    assert len(files) == 2 and files[0].endswith("-first.pt") and files[1].endswith("-next.pt")
+    files = sorted(p.name.rsplit("-", 1)[1] for p in (tmp_path / "torchscript").iterdir())
+    assert files == ["first.pt", "next.pt", "voxels.pt"]
 
     monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())  # a new process: only the disk has them
 
@@ -105,12 +106,12 @@ def test_a_damaged_cache_file_is_traced_again_and_an_unwritable_cache_is_skipped
     assert [w.history for w in want] == [0, 1, 2]
     monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path))
     stream = MotionStream(model, graph_cache=True)
-    for first in (True, False):
-        path = stream._traced.path(first)
+    for kind in ("voxels", "first", "next"):
+        path = stream._traced.path(kind)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"not a TorchScript archive")
     assert all(_same(stream.step(*s), w) for s, w in zip(seq, want))
-    assert torch.jit.load(str(stream._traced.path(True))) is not None  # rewritten whole
+    assert torch.jit.load(str(stream._traced.path("first"))) is not None  # rewritten whole
 
     monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
     blocker = tmp_path / "a-file"
@@ -129,4 +130,4 @@ def test_the_process_keeps_a_few_networks_graphs(monkeypatch):
         for t in range(2):
             stream.step(pts, np.eye(4), t * 100_000_000)
     kept = list(traced._GRAPHS)
-    assert len(kept) == 4 and {k for k, _ in kept} == {stream._traced.key, kept[0][0]}
+    assert len(kept) == 4 and [k for k, _ in kept].count(stream._traced.key) == 3

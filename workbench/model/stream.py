@@ -122,8 +122,11 @@ class MotionStream:
         model, grid, variant = self.model, self.grid, self.config.variant
         if variant is Variant.PCT:
             return self._run_pct(pts, pose)
-        zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
-        voxels = model.voxelize(pts, zeros, grid, 1)
+        if self._traced is not None:
+            voxels = self._traced.voxelize(pts)
+        else:
+            zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
+            voxels = model.voxelize(pts, zeros, grid, 1)
         if self._onnx is not None:
             cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
             self._hidden, out = self._onnx.step(voxels, self._hidden, cfp)

@@ -1,22 +1,22 @@
 """The torch runtime's recurrent step as TorchScript graphs: the same operators, one call.
 
-`MotionStream` on the torch runtime runs AMDNet-RNN's step (VFE, columns, BEV convs, the cell
-with its ego-motion warp, backbone and heads) as a traced, frozen TorchScript graph of its own
-eager code: the same ATen operators on the same tensors, run by TorchScript's plain interpreter
-(no profiling runs, no fusion), so the outputs are the eager step's bit for bit
-(tests/test_model_traced.py). What changes is that Python enters the step once instead of once per
-operator. That matters where annotate runs the model beside its other stages in one process:
-each eager operator gives the GIL up and must win it back from the reader and writer threads
-(the registration library holds it through its calls), which cost the model 7-14 ms of a
-~21 ms step on 2 cores (docs/NOTES.md); a graph gives it up once.
+`MotionStream` on the torch runtime runs AMDNet-RNN's voxeliser and step (VFE, columns, BEV
+convs, the cell with its ego-motion warp, backbone and heads) as traced, frozen TorchScript
+graphs of its own eager code: the same ATen operators on the same tensors, run by TorchScript's
+plain interpreter (no profiling runs, no fusion), so the outputs are the eager ones bit for bit
+(tests/test_model_traced.py). What changes is that Python enters a sweep twice instead of once
+per operator. That matters where annotate runs the model beside its other stages in one
+process: each eager operator gives the GIL up and must win it back from the reader and writer
+threads (the registration library holds it through its calls), which cost the model 7-14 ms
+of a ~21 ms step on 2 cores (docs/NOTES.md).
 
-Two graphs per network and grid: a sequence's first step (no state: zeros, nothing warped) and
-every later one, each traced on the first sweep that needs it (~0.15 s) and kept for the
-process and on disk beside the exported ONNX graphs (`workbench.model.runtime.cache_dir`'s
-parent, `torchscript/`, keyed by the weights, config, grid and torch version: loading one takes
-~10 ms). A cache that cannot be written is skipped, a file that cannot be read is traced again.
-The sizes that vary from sweep to sweep (points, voxels, columns) are traced as sizes; an empty
-sweep runs eagerly.
+Three graphs per network and grid: the voxeliser, a sequence's first step (no state: zeros,
+nothing warped) and every later one, each traced on the first sweep that needs it (~0.15 s for
+a step) and kept for the process and on disk beside the exported ONNX graphs
+(`workbench.model.runtime.cache_dir`'s parent, `torchscript/`, keyed by the weights, config,
+grid and torch version: loading one takes ~10 ms). A cache that cannot be written is skipped,
+a file that cannot be read is traced again. The sizes that vary from sweep to sweep (points,
+voxels, columns) are traced as sizes; a sweep with no point inside the grid runs the eager step.
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ from workbench.model.voxelize import Voxels
 
 __all__ = ["TracedStep", "traced_cache_dir"]
 
-# This process's graphs by (key, first), the most recently used last; a few networks' worth (a
+# This process's graphs by (key, kind), the most recently used last; a few networks' worth (a
 # training run evaluates a new checkpoint now and then: the old ones' graphs are let go).
-_GRAPHS: OrderedDict[tuple[str, bool], torch.jit.ScriptModule] = OrderedDict()
-_KEEP = 8
+_GRAPHS: OrderedDict[tuple[str, str], torch.jit.ScriptModule] = OrderedDict()
+_KEEP = 12
 _LOCK = threading.Lock()
 
 
@@ -68,8 +68,21 @@ class _Step(nn.Module):
         return hidden, out.velocity, out.seg_logit
 
 
+class _Voxelize(nn.Module):
+    """`AMDNet.voxelize` of one sweep (batch 1): points -> a `Voxels`' fields."""
+
+    def __init__(self, net: nn.Module, grid: GridConfig) -> None:
+        super().__init__()
+        self.net, self.grid = net, grid
+
+    def forward(self, points):
+        batch = torch.zeros(points.shape[0], dtype=torch.int64, device=points.device)
+        return tuple(self.net.voxelize(points, batch, self.grid, 1))
+
+
 class TracedStep:
-    """`step(voxels, hidden_prev, curr_from_prev)` -> (hidden, velocity, seg_logit) as
+    """`voxelize(points)` -> `Voxels` as `AMDNet.voxelize` gives them for one sweep, and
+    `step(voxels, hidden_prev, curr_from_prev)` -> (hidden, velocity, seg_logit) as
     `AMDNet.encode`, `cell_step` and `decode` of `net` give them (module docstring). `net` is the
     eval-mode copy that runs (e.g. `MotionStream.model`), `model` the network it was made from
     (its weights and config name the cached graphs), `grid` the outputs' grid. `folder`: the
@@ -82,7 +95,11 @@ class TracedStep:
         self.net, self.grid = net, grid
         self.key = _graph_key(model, grid)
         self.folder = (folder or traced_cache_dir()) if cache else None
-        self._graphs: dict[bool, torch.jit.ScriptModule] = {}
+        self._graphs: dict[str, torch.jit.ScriptModule] = {}
+
+    def voxelize(self, points: torch.Tensor) -> Voxels:
+        """`AMDNet.voxelize(points, zeros, grid, 1)` of `net`."""
+        return Voxels(*self._run("voxels", (points,)))
 
     def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
              curr_from_prev: torch.Tensor | None):
@@ -90,49 +107,53 @@ class TracedStep:
         first = hidden_prev is None
         if first:  # the graph's inputs are tensors: these stand in, unused
             hidden_prev = curr_from_prev = torch.zeros(0)
-        inputs = (*voxels, hidden_prev, curr_from_prev)
-        graph = self._graphs.get(first)
+        return self._run("first" if first else "next", (*voxels, hidden_prev, curr_from_prev))
+
+    def _run(self, kind: str, inputs: tuple):
+        graph = self._graphs.get(kind)
         if graph is None:
-            graph = self._graphs[first] = self._graph(first, inputs)
+            graph = self._graphs[kind] = self._graph(kind, inputs)
         with torch.jit.optimized_execution(False):  # the plain interpreter: the eager numerics
             return graph(*inputs)
 
-    def path(self, first: bool) -> Path | None:
+    def path(self, kind: str) -> Path | None:
+        """The cache file of a graph: `kind` "voxels", "first" or "next"."""
         if self.folder is None:
             return None
-        return self.folder / f"amdnet-{self.key[:24]}-{'first' if first else 'next'}.pt"
+        return self.folder / f"amdnet-{self.key[:24]}-{kind}.pt"
 
-    def _graph(self, first: bool, inputs: tuple) -> torch.jit.ScriptModule:
+    def _graph(self, kind: str, inputs: tuple) -> torch.jit.ScriptModule:
         with _LOCK:
-            graph = _GRAPHS.get((self.key, first))
+            graph = _GRAPHS.get((self.key, kind))
             if graph is not None:
-                _GRAPHS.move_to_end((self.key, first))
+                _GRAPHS.move_to_end((self.key, kind))
                 return graph
-        path = self.path(first)
+        path = self.path(kind)
         if path is not None and path.is_file():
             try:
                 graph = torch.jit.load(str(path))
             except Exception:  # a damaged or foreign file: traced again below
                 graph = None
         if graph is None:
-            graph = self._trace(first, inputs)
+            graph = self._trace(kind, inputs)
             if path is not None:
                 _save(graph, path)
         with _LOCK:
-            graph = _GRAPHS.setdefault((self.key, first), graph)
+            graph = _GRAPHS.setdefault((self.key, kind), graph)
             while len(_GRAPHS) > _KEEP:
                 _GRAPHS.popitem(last=False)
             return graph
 
-    def _trace(self, first: bool, inputs: tuple) -> torch.jit.ScriptModule:
+    def _trace(self, kind: str, inputs: tuple) -> torch.jit.ScriptModule:
         with warnings.catch_warnings():
             # Shape checks (Python booleans of sizes that never change: the grid's, a 4x4
             # matrix's) are traced as the constants they are; `torch.jit.trace` is deprecated
             # in favour of torch.export, whose graphs run through Python again.
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            traced = torch.jit.trace(_Step(self.net, self.grid, first).eval(), inputs,
-                                     check_trace=False)
+            module = (_Voxelize(self.net, self.grid) if kind == "voxels"
+                      else _Step(self.net, self.grid, first=kind == "first"))
+            traced = torch.jit.trace(module.eval(), inputs, check_trace=False)
             return torch.jit.freeze(traced.eval(), optimize_numerics=False)
 
 
