@@ -3,6 +3,7 @@ step's outputs bit for bit, traced once and cached on disk."""
 
 from __future__ import annotations
 
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 
@@ -111,7 +112,9 @@ def test_a_damaged_cache_file_is_traced_again_and_an_unwritable_cache_is_skipped
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"not a TorchScript archive")
     assert all(_same(stream.step(*s), w) for s, w in zip(seq, want))
-    assert torch.jit.load(str(stream._traced.path("first"))) is not None  # rewritten whole
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        assert torch.jit.load(str(stream._traced.path("first"))) is not None  # rewritten whole
 
     monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
     blocker = tmp_path / "a-file"
@@ -131,3 +134,14 @@ def test_the_process_keeps_a_few_networks_graphs(monkeypatch):
             stream.step(pts, np.eye(4), t * 100_000_000)
     kept = list(traced._GRAPHS)
     assert len(kept) == 4 and [k for k, _ in kept].count(stream._traced.key) == 3
+
+
+def test_a_graph_of_other_code_or_an_unfolded_model_is_not_used(monkeypatch):
+    """The cache key holds the model's source: graphs traced by another version of the code are
+    not loaded. `optimize=False` (the model as it is, BatchNorm unfolded) runs eagerly."""
+    model = small_model()
+    key = MotionStream(model)._traced.key
+    traced._code_digest.cache_clear()
+    monkeypatch.setattr(traced, "_code_digest", lambda: "another version")
+    assert MotionStream(model)._traced.key != key
+    assert MotionStream(model, optimize=False)._traced is None

@@ -39,8 +39,9 @@ class MotionStream:
     voxelisation as the exported graph (`export.py`) in ONNX Runtime, with the same state rules;
     `onnx_graph` runs another file with that graph's inputs and outputs (e.g. a quantised copy).
     On the torch runtime an RNN step on the CPU runs as TorchScript graphs of the same eager code
-    (`workbench.model.traced`; the outputs bit for bit, one Python call a step; `traced=False`:
-    eagerly), traced at the first sweeps or, with `graph_cache`, loaded from the disk cache.
+    (`workbench.model.traced`; the outputs bit for bit, two Python calls a sweep; `traced=False`
+    or `optimize=False`: eagerly), traced at the first sweeps or, with `graph_cache`, loaded from
+    the disk cache.
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
@@ -69,8 +70,9 @@ class MotionStream:
             self._onnx = OnnxStep(model, self.grid, graph=onnx_graph)
         # torch, RNN on the CPU: the step as TorchScript graphs of the eager code (`traced.py`).
         self._traced = None
-        if (traced and self.runtime is Runtime.TORCH and self.config.variant is Variant.RNN
-                and self.device.type == "cpu"):
+        # (Of the inference copy only: `optimize=False` runs the model as it is, eagerly.)
+        if (traced and optimize and self.runtime is Runtime.TORCH
+                and self.config.variant is Variant.RNN and self.device.type == "cpu"):
             self._traced = TracedStep(model, self.model, self.grid, cache=graph_cache)
         if max_gap_ns <= 0:
             raise InputError(f"max_gap_ns must be > 0, got {max_gap_ns}")

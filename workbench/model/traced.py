@@ -14,13 +14,15 @@ Three graphs per network and grid: the voxeliser, a sequence's first step (no st
 nothing warped) and every later one, each traced on the first sweep that needs it (~0.15 s for
 a step) and kept for the process and on disk beside the exported ONNX graphs
 (`workbench.model.runtime.cache_dir`'s parent, `torchscript/`, keyed by the weights, config,
-grid and torch version: loading one takes ~10 ms). A cache that cannot be written is skipped,
+grid, torch version and the model's source code: loading one takes ~10 ms). A cache that cannot be written is skipped,
 a file that cannot be read is traced again. The sizes that vary from sweep to sweep (points,
 voxels, columns) are traced as sizes; a sweep with no point inside the grid runs the eager step.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import threading
 import warnings
@@ -93,7 +95,9 @@ class TracedStep:
         from workbench.model.runtime import _graph_key
 
         self.net, self.grid = net, grid
-        self.key = _graph_key(model, grid)
+        # The weights, config, grid and torch version, and this code: a cached graph of an
+        # earlier version of the model's code is never run.
+        self.key = hashlib.sha256(f"{_graph_key(model, grid)} {_code_digest()}".encode()).hexdigest()
         self.folder = (folder or traced_cache_dir()) if cache else None
         self._graphs: dict[str, torch.jit.ScriptModule] = {}
 
@@ -131,7 +135,9 @@ class TracedStep:
         path = self.path(kind)
         if path is not None and path.is_file():
             try:
-                graph = torch.jit.load(str(path))
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)  # see `_trace`
+                    graph = torch.jit.load(str(path))
             except Exception:  # a damaged or foreign file: traced again below
                 graph = None
         if graph is None:
@@ -157,12 +163,26 @@ class TracedStep:
             return torch.jit.freeze(traced.eval(), optimize_numerics=False)
 
 
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """sha256 of the source the graphs are traced from: `workbench/model/*.py` and
+    `workbench/grid.py`."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted((root / "model").glob("*.py")) + [root / "grid.py"]:
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def _save(graph: torch.jit.ScriptModule, path: Path) -> None:
     """Atomically, or not at all (a read-only cache costs a trace per process, nothing else)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.jit.save(graph, str(tmp))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # see `TracedStep._trace`
+            torch.jit.save(graph, str(tmp))
         tmp.replace(path)  # concurrent workers each write their own temp, one wins
     except (OSError, RuntimeError):  # torch.jit.save reports a failed write as RuntimeError
         try:
