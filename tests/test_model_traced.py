@@ -145,3 +145,66 @@ def test_a_graph_of_other_code_or_an_unfolded_model_is_not_used(monkeypatch):
     monkeypatch.setattr(traced, "_code_digest", lambda: "another version")
     assert MotionStream(model)._traced.key != key
     assert MotionStream(model, optimize=False)._traced is None
+
+
+def test_the_torchscript_export_runs_the_stream_s_step_bit_for_bit(tmp_path):
+    """`export_torchscript`: one archive whose `forward` voxelises and whose `first` / `next` step,
+    as a LibTorch user calls them, gives the eager stream's outputs; config, grid and metadata
+    ride along as extra files."""
+    import json
+
+    from workbench.errors import ConfigError, OutputExistsError
+    from workbench.grid import curr_from_prev
+    from workbench.model import AMDNetOutput, Variant, export_torchscript
+
+    model = small_model(state_stride=2)
+    path = export_torchscript(model, tmp_path / "m.pt", metadata={"checkpoint": "x"})
+    extra = {"model_config.json": "", "grid.json": "", "metadata.json": ""}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        graph = torch.jit.load(str(path), _extra_files=extra)
+    assert json.loads(extra["model_config.json"])["state_stride"] == 2
+    assert json.loads(extra["metadata.json"]) == {"checkpoint": "x"}
+    eager = MotionStream(model, traced=False)
+    hidden, last = None, None
+    with torch.inference_mode():
+        for pts, pose, t_ns in _sequence(6)[:3] + [(sweep(500, seed=9), poses(5)[4], 500_000_000)]:
+            want = eager.step(pts, pose, t_ns)
+            fields = graph(torch.from_numpy(pts))
+            if hidden is None:
+                hidden, velocity, seg = graph.first(*fields, torch.zeros(0), torch.zeros(0))
+            else:
+                cfp = torch.from_numpy(curr_from_prev(last, pose)[None])
+                hidden, velocity, seg = graph.next(*fields, hidden, cfp)
+            last = pose
+            out = AMDNetOutput(velocity, seg)
+            assert np.array_equal(out.masked_velocity(model.config.seg_threshold)[0].numpy(),
+                                  want.velocity)
+            assert torch.equal(hidden, eager._hidden)
+    with pytest.raises(OutputExistsError):
+        export_torchscript(model, path)
+    with pytest.raises(ConfigError, match="rnn"):
+        export_torchscript(small_model(Variant.CONV3D), tmp_path / "c.pt")
+
+
+def test_cli_exports_torchscript_beside_the_checkpoint_and_refuses_int8(tmp_path, capsys):
+    """`workbench export CKPT --format torchscript` writes CKPT.pt naming its checkpoint;
+    `--int8` is an ONNX option and says so."""
+    import json
+
+    from workbench import cli
+    from workbench.model import save_checkpoint
+
+    ckpt = save_checkpoint(tmp_path / "small.safetensors", small_model(seed=1))
+    with pytest.raises(SystemExit) as done:
+        cli.app(["export", str(ckpt), "--format", "torchscript"], prog_name="workbench")
+    assert done.value.code == 0
+    assert capsys.readouterr().out.startswith(f"wrote {tmp_path / 'small.pt'}")
+    extra = {"metadata.json": ""}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.load(str(tmp_path / "small.pt"), _extra_files=extra)
+    assert json.loads(extra["metadata.json"])["checkpoint"] == "small.safetensors"
+    with pytest.raises(SystemExit) as done:
+        cli.app(["export", str(ckpt), "--format", "torchscript", "--int8"], prog_name="workbench")
+    assert done.value.code == 2 and "ONNX" in capsys.readouterr().err

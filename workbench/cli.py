@@ -474,9 +474,10 @@ def average_weights_cmd(
 @app.command("export")
 def export_cmd(
     weights: Optional[Path] = typer.Argument(None, help=_WEIGHTS_HELP),
-    fmt: str = typer.Option("onnx", "--format", help="onnx (the only format for now)."),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx, "
-                                                                 "or amdnet_rnn.onnx here)."),
+    fmt: str = typer.Option("onnx", "--format", help="onnx, or torchscript (LibTorch)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Output (default WEIGHTS.onnx "
+                                                                 "or .pt, or amdnet_rnn.onnx "
+                                                                 "or .pt here)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
     int8: bool = typer.Option(False, "--int8", help="The backbone's convolutions in int8, "
                                                     "calibrated on --calibration (docs/export.md)."),
@@ -486,32 +487,47 @@ def export_cmd(
     calibration_sweeps: int = typer.Option(24, "--calibration-sweeps", min=2,
                                            help="With --int8: sweeps of the calibration log."),
 ):
-    """Export the network's streaming step as one ONNX graph (docs/export.md).
+    """Export the network's streaming step as one ONNX graph, or as a TorchScript archive
+    (docs/export.md).
 
-    Inputs: the voxelised sweep, the previous hidden state and the 4x4 ego motion between the
-    two sweeps; outputs: the new hidden state, velocity and segmentation. Needs the onnx extra
-    (`pip install 'motion-workbench[onnx]'`).
+    ONNX: inputs the voxelised sweep, the previous hidden state and the 4x4 ego motion between
+    the two sweeps; outputs the new hidden state, velocity and segmentation. Needs the onnx
+    extra (`pip install 'motion-workbench[onnx]'`). TorchScript (`--format torchscript`, for
+    LibTorch): the voxeliser too, and the step the torch runtime runs, bit for bit.
 
     Examples:
 
     ```
     workbench export --format onnx -o amdnet.onnx
     workbench export runs/a/final.safetensors
+    workbench export fast --format torchscript -o amdnet_fast.pt
     workbench export --int8 -o amdnet_int8.onnx
     workbench annotate LOG --runtime onnxruntime --onnx-graph amdnet_int8.onnx
     ```
     """
-    if fmt != "onnx":
-        raise typer.BadParameter(f"--format must be onnx, got {fmt!r}")
+    if fmt not in ("onnx", "torchscript"):
+        raise typer.BadParameter(f"--format must be onnx or torchscript, got {fmt!r}")
     if calibration is not None and not int8:
         raise typer.BadParameter("--calibration calibrates an --int8 export; add --int8")
+    if int8 and fmt != "onnx":
+        raise typer.BadParameter("--int8 writes an ONNX graph; drop --format torchscript")
     from workbench.model import checkpoint_sha256, export_onnx, load_checkpoint, weights_path
 
     path = weights_path(weights)
+    suffix = ".onnx" if fmt == "onnx" else ".pt"
     if out is None:  # beside the user's checkpoint; a shipped network's goes here
-        out = path.with_suffix(".onnx") if path == weights else Path(path.stem + ".onnx")
+        out = path.with_suffix(suffix) if path == weights else Path(path.stem + suffix)
     model, _ = load_checkpoint(path)
     c = model.config
+    if fmt == "torchscript":
+        from workbench.model import export_torchscript
+
+        written = export_torchscript(model, out, force=force,
+                                     metadata={"checkpoint": path.name,
+                                               "checkpoint_sha256": checkpoint_sha256(path)})
+        typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {c.variant.value}, "
+                   f"grid {c.grid.H}x{c.grid.W}, TorchScript)")
+        return
     if int8:
         written = _export_int8(model, out, calibration, calibration_sweeps, force)
         typer.echo(f"wrote {written} ({written.stat().st_size / 1e6:.1f} MB, {c.variant.value}, "

@@ -35,7 +35,7 @@ from torch import nn
 from workbench.grid import GridConfig
 from workbench.model.voxelize import Voxels
 
-__all__ = ["TracedStep", "traced_cache_dir"]
+__all__ = ["TracedStep", "export_torchscript", "traced_cache_dir"]
 
 # This process's graphs by (key, kind), the most recently used last; a few networks' worth (a
 # training run evaluates a new checkpoint now and then: the old ones' graphs are let go).
@@ -189,3 +189,81 @@ def _save(graph: torch.jit.ScriptModule, path: Path) -> None:
             tmp.unlink(missing_ok=True)
         except OSError:
             pass
+
+
+class _Exported(nn.Module):
+    """The three graphs as one module's methods: `forward` (the voxeliser), `first`, `next`."""
+
+    def __init__(self, net: nn.Module, grid: GridConfig) -> None:
+        super().__init__()
+        self.voxels = _Voxelize(net, grid)
+        self.first_step = _Step(net, grid, first=True)
+        self.next_step = _Step(net, grid, first=False)
+
+    def forward(self, points):
+        return self.voxels(points)
+
+    def first(self, coords, keep, column, columns, features, sorted_voxel, counts, order,
+              hidden_prev, curr_from_prev):
+        return self.first_step(coords, keep, column, columns, features, sorted_voxel, counts,
+                               order, hidden_prev, curr_from_prev)
+
+    def next(self, coords, keep, column, columns, features, sorted_voxel, counts, order,
+             hidden_prev, curr_from_prev):
+        return self.next_step(coords, keep, column, columns, features, sorted_voxel, counts,
+                              order, hidden_prev, curr_from_prev)
+
+
+def export_torchscript(model: nn.Module, path: str | Path, *, grid: GridConfig | None = None,
+                       metadata: dict[str, str] | None = None, force: bool = False) -> Path:
+    """Write the RNN model's voxeliser and step as one TorchScript archive (docs/export.md):
+    `forward(points)` -> the `Voxels` fields, `first(*fields, empty, empty)` and
+    `next(*fields, hidden_prev, curr_from_prev)` -> (hidden, velocity, seg_logit), the graphs
+    `MotionStream` runs (the same outputs bit for bit). The archive's extra files hold the model
+    config (`model_config.json`), the grid (`grid.json`) and any `metadata` strings
+    (`metadata.json`). Written to a temporary file renamed into place; an existing `path` is
+    refused unless `force`."""
+    import json
+
+    from workbench.errors import ConfigError, OutputExistsError
+    from workbench.model.config import Variant
+    from workbench.model.inference import optimize_for_inference
+
+    path = Path(path)
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path} exists; pass force=True (--force) to replace it")
+    if model.config.variant is not Variant.RNN:
+        raise ConfigError(f"only the {Variant.RNN.value} variant exports as a streaming step, "
+                          f"got {model.config.variant.value}")
+    grid = grid if grid is not None else model.config.grid
+    model.config.check_grid(grid)
+    net = optimize_for_inference(model)
+    # A synthetic sweep to trace with: the sizes are traced as sizes, not kept.
+    g = torch.Generator().manual_seed(0)
+    lo = torch.tensor([grid.x_min_m, grid.y_min_m, grid.z_min_m])
+    hi = torch.tensor([grid.x_max_m, grid.y_max_m, grid.z_max_m])
+    n = 512
+    points = torch.cat([lo + (hi - lo) * torch.rand(n, 3, generator=g),
+                        torch.rand(n, model.config.num_point_features - 3, generator=g)], 1)
+    state = model.config.state_grid(grid)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # see `TracedStep._trace`
+        warnings.simplefilter("ignore", DeprecationWarning)
+        fields = _Voxelize(net, grid)(points)
+        hidden = torch.zeros(1, model.config.hidden_channels, state.H, state.W)
+        empty = torch.zeros(0)
+        traced = torch.jit.trace_module(_Exported(net, grid).eval(), {
+            "forward": (points,), "first": (*fields, empty, empty),
+            "next": (*fields, hidden, torch.eye(4, dtype=torch.float64)[None])}, check_trace=False)
+        frozen = torch.jit.freeze(traced.eval(), preserved_attrs=["first", "next"],
+                                  optimize_numerics=False)
+        extra = {"model_config.json": json.dumps(model.config.to_dict(), sort_keys=True),
+                 "grid.json": json.dumps(grid.__dict__, sort_keys=True),
+                 "metadata.json": json.dumps(metadata or {}, sort_keys=True)}
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            torch.jit.save(frozen, str(tmp), _extra_files=extra)
+            tmp.replace(path)
+        finally:
+            tmp.unlink(missing_ok=True)
+    return path
