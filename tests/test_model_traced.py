@@ -141,8 +141,8 @@ def test_a_graph_of_other_code_or_an_unfolded_model_is_not_used(monkeypatch):
     not loaded. `optimize=False` (the model as it is, BatchNorm unfolded) runs eagerly."""
     model = small_model()
     key = MotionStream(model)._traced.key
-    traced._code_digest.cache_clear()
-    monkeypatch.setattr(traced, "_code_digest", lambda: "another version")
+    traced.code_digest.cache_clear()
+    monkeypatch.setattr(traced, "code_digest", lambda: "another version")
     assert MotionStream(model)._traced.key != key
     assert MotionStream(model, optimize=False)._traced is None
 

@@ -26,7 +26,8 @@ from workbench.model.voxelize import Voxels
 __all__ = ["Runtime", "OnnxStep", "cache_dir", "require_onnxruntime"]
 
 EXTRA_HINT = "pip install 'motion-workbench[onnx]'"
-_FORMAT = "streaming-step/1"  # bump when the graph's inputs, outputs or contents change
+# Bump when the graph's inputs or outputs change (`_graph_key` hashes the code it comes from).
+_FORMAT = "streaming-step/1"
 _LOCK = threading.Lock()
 _SESSIONS: dict[tuple[str, int], object] = {}  # (graph key, threads) -> session, per process
 
@@ -50,8 +51,12 @@ def cache_dir() -> Path:
 
 
 def _graph_key(model: AMDNet, grid: GridConfig) -> str:
+    """The cache name of `model`'s graphs on `grid`: its config and weights, the torch version
+    and the source the graphs come from (an upgrade never runs a graph of older code)."""
+    from workbench.model.traced import code_digest
+
     h = hashlib.sha256()
-    versions = {"format": _FORMAT, "torch": torch.__version__}
+    versions = {"format": _FORMAT, "torch": torch.__version__, "code": code_digest()}
     h.update(json.dumps([model.config.to_dict(), grid.__dict__, versions], sort_keys=True).encode())
     for name, t in sorted(model.state_dict().items()):
         h.update(name.encode())

@@ -14,9 +14,10 @@ Three graphs per network and grid: the voxeliser, a sequence's first step (no st
 nothing warped) and every later one, each traced on the first sweep that needs it (~0.15 s for
 a step) and kept for the process and on disk beside the exported ONNX graphs
 (`workbench.model.runtime.cache_dir`'s parent, `torchscript/`, keyed by the weights, config,
-grid, torch version and the model's source code: loading one takes ~10 ms). A cache that cannot be written is skipped,
-a file that cannot be read is traced again. The sizes that vary from sweep to sweep (points,
-voxels, columns) are traced as sizes; a sweep with no point inside the grid runs the eager step.
+grid, torch version and the model's source code, `runtime._graph_key`: loading one takes
+~10 ms). A cache that cannot be written is skipped, a file that cannot be read is traced again.
+The sizes that vary from sweep to sweep (points, voxels, columns) are traced as sizes; a sweep
+with no point inside the grid runs the eager step.
 """
 
 from __future__ import annotations
@@ -95,9 +96,8 @@ class TracedStep:
         from workbench.model.runtime import _graph_key
 
         self.net, self.grid = net, grid
-        # The weights, config, grid and torch version, and this code: a cached graph of an
-        # earlier version of the model's code is never run.
-        self.key = hashlib.sha256(f"{_graph_key(model, grid)} {_code_digest()}".encode()).hexdigest()
+        # The weights, config, grid, torch version and the model's code (`code_digest`).
+        self.key = _graph_key(model, grid)
         self.folder = (folder or traced_cache_dir()) if cache else None
         self._graphs: dict[str, torch.jit.ScriptModule] = {}
 
@@ -164,7 +164,7 @@ class TracedStep:
 
 
 @functools.lru_cache(maxsize=1)
-def _code_digest() -> str:
+def code_digest() -> str:
     """sha256 of the source the graphs are traced from: `workbench/model/*.py` and
     `workbench/grid.py`."""
     root = Path(__file__).resolve().parents[1]
