@@ -67,7 +67,7 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=16)
     args = ap.parse_args()
     model, _ = load_default_model()
-    stream = MotionStream(model)
+    stream = MotionStream(model, traced=False)  # its conv hooks must see every layer
     net, grid = stream.model, stream.grid
     clouds: dict[str, list[np.ndarray]] = {}
     kitti = args.data / "kitti-odometry-00" / "sequences" / "00" / "velodyne"

@@ -24,10 +24,10 @@ def _fresh_graphs(monkeypatch):
     monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
 
 
-def _sequence(T: int = 9):
+def _sequence(T: int = 10):
     """(points, pose, t_ns) of a drive with every case the stream knows: clouds of different
     sizes, a pose missing (a reset), a time gap (a reset), an empty sweep and one with no point
-    inside the grid."""
+    inside the grid (both run eagerly), then a sweep stepped from the state they left."""
     world = poses(T)
     out = []
     for t in range(T):
@@ -112,9 +112,7 @@ def test_a_damaged_cache_file_is_traced_again_and_an_unwritable_cache_is_skipped
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"not a TorchScript archive")
     assert all(_same(stream.step(*s), w) for s, w in zip(seq, want))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        assert torch.jit.load(str(stream._traced.path("first"))) is not None  # rewritten whole
+    assert traced._load(stream._traced.path("first")) is not None  # rewritten whole
 
     monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
     blocker = tmp_path / "a-file"
@@ -141,9 +139,20 @@ def test_a_graph_of_other_code_or_an_unfolded_model_is_not_used(monkeypatch):
     not loaded. `optimize=False` (the model as it is, BatchNorm unfolded) runs eagerly."""
     model = small_model()
     key = MotionStream(model)._traced.key
+    read = Path.read_bytes
+
+    def edited(path):  # the same files, one of them changed
+        data = read(path)
+        return data + b"\n# edited" if path.name == "voxelize.py" else data
+
     traced.code_digest.cache_clear()
-    monkeypatch.setattr(traced, "code_digest", lambda: "another version")
-    assert MotionStream(model)._traced.key != key
+    monkeypatch.setattr(Path, "read_bytes", edited)
+    try:
+        assert MotionStream(model)._traced.key != key
+    finally:
+        monkeypatch.undo()
+        traced.code_digest.cache_clear()
+    assert MotionStream(model)._traced.key == key
     assert MotionStream(model, optimize=False)._traced is None
 
 
@@ -208,3 +217,93 @@ def test_cli_exports_torchscript_beside_the_checkpoint_and_refuses_int8(tmp_path
     with pytest.raises(SystemExit) as done:
         cli.app(["export", str(ckpt), "--format", "torchscript", "--int8"], prog_name="workbench")
     assert done.value.code == 2 and "ONNX" in capsys.readouterr().err
+
+
+def test_a_cache_file_damaged_inside_is_not_run(tmp_path, monkeypatch):
+    """A cached graph whose bytes no longer match their digest (here: one byte inside changed,
+    the archive may still load) is traced again, not run."""
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path))
+    model, seq = small_model(), _sequence(3)
+    eager = MotionStream(model, traced=False)
+    want = [eager.step(*x) for x in seq]
+    first = MotionStream(model, graph_cache=True)
+    [first.step(*x) for x in seq]
+    path = first._traced.path("first")
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    path.write_bytes(bytes(data))
+    assert traced._load(path) is None
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
+    again = MotionStream(model, graph_cache=True)
+    assert all(_same(again.step(*x), w) for x, w in zip(seq, want))
+    assert traced._load(path) is not None  # written again whole
+
+
+def test_an_unreadable_cache_or_a_failed_trace_runs_eagerly(tmp_path, monkeypatch):
+    """A cache file that cannot be read costs nothing but the cache; a network the tracer
+    cannot follow runs eagerly, with one warning."""
+    model, seq = small_model(), _sequence(3)
+    eager = MotionStream(model, traced=False)
+    want = [eager.step(*x) for x in seq]
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path))
+    MotionStream(model, graph_cache=True).step(*seq[0])  # the cache holds the graphs
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
+    traced.code_digest()  # read before the files become unreadable
+    read = Path.read_bytes
+
+    def no_access(self):
+        if self.suffix == ".pt":
+            raise PermissionError(13, "Permission denied", str(self))
+        return read(self)
+
+    monkeypatch.setattr(Path, "read_bytes", no_access)
+    stream = MotionStream(model, graph_cache=True)
+    assert all(_same(stream.step(*x), w) for x, w in zip(seq, want))
+    monkeypatch.setattr(Path, "read_bytes", read)
+
+    monkeypatch.setattr(traced, "_GRAPHS", OrderedDict())
+
+    def untraceable(*a, **k):
+        raise RuntimeError("cannot follow this network")
+
+    monkeypatch.setattr(traced, "_trace_checked", untraceable)
+    stream = MotionStream(model)
+    with pytest.warns(UserWarning, match="runs eagerly"):
+        got = [stream.step(*x) for x in seq]
+    assert stream._traced.failed and all(_same(g, w) for g, w in zip(got, want))
+
+
+def test_under_cpu_autocast_the_stream_runs_eagerly():
+    """The graphs are fp32: under autocast the eager step runs (as it would without graphs),
+    before or after the graphs were traced."""
+    model, seq = small_model(), _sequence(3)
+    for order in ("graphs first", "autocast first"):
+        graphs, eager = MotionStream(model), MotionStream(model, traced=False)
+        if order == "graphs first":
+            graphs.step(*seq[0]), eager.step(*seq[0])
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            for x in seq[1:]:
+                assert _same(graphs.step(*x), eager.step(*x))
+        assert _same(graphs.step(*seq[0]), eager.step(*seq[0]))  # fp32 again (a reset)
+
+
+def test_what_the_tracer_may_bake_in_is_the_listed_shape_checks():
+    """Tracing warns only at the sites `_BAKED` lists (and affine_grid's checks); a warning
+    elsewhere makes the trace fail, and the step run eagerly."""
+    import unittest.mock as mock
+
+    model, seq = small_model(state_stride=2), _sequence(3)
+    seen = []
+    check = traced._baked_ok
+
+    def spy(message):
+        seen.append((Path(message.filename).name, check(message)))
+        return check(message)
+
+    with mock.patch.object(traced, "_baked_ok", spy):
+        stream = MotionStream(model)
+        [stream.step(*x) for x in seq]
+    assert not stream._traced.failed and seen and all(ok for _, ok in seen)
+    assert {name for name, _ in seen} == set(traced._BAKED) | {"functional.py"}
+    bad = warnings.WarningMessage("x", torch.jit.TracerWarning, traced.__file__, 1)
+    assert not traced._baked_ok(bad)

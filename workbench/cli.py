@@ -507,16 +507,19 @@ def export_cmd(
     """
     if fmt not in ("onnx", "torchscript"):
         raise typer.BadParameter(f"--format must be onnx or torchscript, got {fmt!r}")
+    if (int8 or calibration is not None) and fmt != "onnx":
+        raise typer.BadParameter("--int8 and --calibration write an ONNX graph; drop "
+                                 "--format torchscript")
     if calibration is not None and not int8:
         raise typer.BadParameter("--calibration calibrates an --int8 export; add --int8")
-    if int8 and fmt != "onnx":
-        raise typer.BadParameter("--int8 writes an ONNX graph; drop --format torchscript")
     from workbench.model import checkpoint_sha256, export_onnx, load_checkpoint, weights_path
 
     path = weights_path(weights)
     suffix = ".onnx" if fmt == "onnx" else ".pt"
     if out is None:  # beside the user's checkpoint; a shipped network's goes here
         out = path.with_suffix(suffix) if path == weights else Path(path.stem + suffix)
+    if out.resolve() == path.resolve():
+        raise typer.BadParameter(f"the output {out} is the checkpoint itself; pass -o")
     model, _ = load_checkpoint(path)
     c = model.config
     if fmt == "torchscript":

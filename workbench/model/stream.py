@@ -39,9 +39,10 @@ class MotionStream:
     voxelisation as the exported graph (`export.py`) in ONNX Runtime, with the same state rules;
     `onnx_graph` runs another file with that graph's inputs and outputs (e.g. a quantised copy).
     On the torch runtime an RNN step on the CPU runs as TorchScript graphs of the same eager code
-    (`workbench.model.traced`; the outputs bit for bit, two Python calls a sweep; `traced=False`
-    or `optimize=False`: eagerly), traced at the first sweeps or, with `graph_cache`, loaded from
-    the disk cache.
+    (`workbench.model.traced`; the outputs bit for bit, two Python calls a sweep; `traced=False`,
+    `optimize=False` or CPU autocast: eagerly), traced at the first sweeps or, with
+    `graph_cache`, loaded from the disk cache. Module hooks do not fire inside a graph: pass
+    `traced=False` to hook the layers.
     """
 
     def __init__(self, model: AMDNet, *, device: str | torch.device = "cpu", grid: GridConfig | None = None,
@@ -124,19 +125,21 @@ class MotionStream:
         model, grid, variant = self.model, self.grid, self.config.variant
         if variant is Variant.PCT:
             return self._run_pct(pts, pose)
-        if self._traced is not None:
-            voxels = self._traced.voxelize(pts)
-        else:
+        traced = self._traced if self._traced is not None and self._traced.active() else None
+        voxels = traced.voxelize(pts) if traced is not None else None
+        if voxels is None:
             zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
             voxels = model.voxelize(pts, zeros, grid, 1)
         if self._onnx is not None:
             cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
             self._hidden, out = self._onnx.step(voxels, self._hidden, cfp)
             return out
-        if self._traced is not None and voxels.num_voxels > 0:
+        if traced is not None and voxels.num_voxels > 0:
             cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
-            self._hidden, velocity, seg_logit = self._traced.step(voxels, self._hidden, cfp)
-            return AMDNetOutput(velocity, seg_logit)
+            out = traced.step(voxels, self._hidden, cfp)
+            if out is not None:
+                self._hidden = out[0]
+                return AMDNetOutput(out[1], out[2])
         x = model.encode(voxels, 1, grid)  # (1, C, H, W)
         if variant.is_recurrent:
             cfp = None

@@ -15,15 +15,19 @@ nothing warped) and every later one, each traced on the first sweep that needs i
 a step) and kept for the process and on disk beside the exported ONNX graphs
 (`workbench.model.runtime.cache_dir`'s parent, `torchscript/`, keyed by the weights, config,
 grid, torch version and the model's source code, `runtime._graph_key`: loading one takes
-~10 ms). A cache that cannot be written is skipped, a file that cannot be read is traced again.
-The sizes that vary from sweep to sweep (points, voxels, columns) are traced as sizes; a sweep
-with no point inside the grid runs the eager step.
+~10 ms). Each file holds its archive's sha256: one that cannot be read or does not match is
+traced again; a cache that cannot be written is skipped. The sizes that vary from sweep to
+sweep (points, voxels, columns) are traced as sizes, and a trace that would bake anything else
+into a graph (a tracer warning outside `_BAKED`) fails; then, and under CPU autocast, the
+eager step runs. A sweep with no point inside the grid runs the eager step.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import io
+import linecache
 import os
 import threading
 import warnings
@@ -89,7 +93,9 @@ class TracedStep:
     `AMDNet.encode`, `cell_step` and `decode` of `net` give them (module docstring). `net` is the
     eval-mode copy that runs (e.g. `MotionStream.model`), `model` the network it was made from
     (its weights and config name the cached graphs), `grid` the outputs' grid. `folder`: the
-    on-disk cache (default `traced_cache_dir()`; None with `cache=False`)."""
+    on-disk cache (default `traced_cache_dir()`; none with `cache=False`, or where no folder or
+    no digest of the code can be had). Check `active()` before each sweep: under CPU autocast,
+    or once a trace failed (warned once), the caller runs eagerly."""
 
     def __init__(self, model: nn.Module, net: nn.Module, grid: GridConfig, *,
                  folder: Path | None = None, cache: bool = True) -> None:
@@ -98,15 +104,28 @@ class TracedStep:
         self.net, self.grid = net, grid
         # The weights, config, grid, torch version and the model's code (`code_digest`).
         self.key = _graph_key(model, grid)
-        self.folder = (folder or traced_cache_dir()) if cache else None
+        self.folder = None
+        if cache and code_digest() is not None:
+            try:
+                self.folder = folder or traced_cache_dir()
+            except (OSError, RuntimeError):  # no home folder to keep a cache in
+                self.folder = None
         self._graphs: dict[str, torch.jit.ScriptModule] = {}
+        self.failed = False
 
-    def voxelize(self, points: torch.Tensor) -> Voxels:
-        """`AMDNet.voxelize(points, zeros, grid, 1)` of `net`."""
-        return Voxels(*self._run("voxels", (points,)))
+    def active(self) -> bool:
+        """Whether the graphs run this sweep: not under autocast (they are fp32 graphs, and a
+        graph traced under autocast would be another network), not after a failed trace."""
+        return not self.failed and not torch.is_autocast_enabled("cpu")
+
+    def voxelize(self, points: torch.Tensor) -> Voxels | None:
+        """`AMDNet.voxelize(points, zeros, grid, 1)` of `net` (None: the trace failed)."""
+        out = self._run("voxels", (points,))
+        return None if out is None else Voxels(*out)
 
     def step(self, voxels: Voxels, hidden_prev: torch.Tensor | None,
              curr_from_prev: torch.Tensor | None):
+        """(hidden, velocity, seg_logit), or None: the trace failed (run the eager step)."""
         assert voxels.num_voxels > 0, "an empty sweep runs eagerly"
         first = hidden_prev is None
         if first:  # the graph's inputs are tensors: these stand in, unused
@@ -114,9 +133,17 @@ class TracedStep:
         return self._run("first" if first else "next", (*voxels, hidden_prev, curr_from_prev))
 
     def _run(self, kind: str, inputs: tuple):
+        if self.failed:
+            return None
         graph = self._graphs.get(kind)
         if graph is None:
-            graph = self._graphs[kind] = self._graph(kind, inputs)
+            try:
+                graph = self._graphs[kind] = self._graph(kind, inputs)
+            except Exception as e:  # a network the tracer cannot follow: eager from now on
+                self.failed = True
+                warnings.warn(f"the torch step runs eagerly: tracing its {kind} graph failed "
+                              f"({type(e).__name__}: {e})", stacklevel=4)
+                return None
         with torch.jit.optimized_execution(False):  # the plain interpreter: the eager numerics
             return graph(*inputs)
 
@@ -133,13 +160,7 @@ class TracedStep:
                 _GRAPHS.move_to_end((self.key, kind))
                 return graph
         path = self.path(kind)
-        if path is not None and path.is_file():
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", DeprecationWarning)  # see `_trace`
-                    graph = torch.jit.load(str(path))
-            except Exception:  # a damaged or foreign file: traced again below
-                graph = None
+        graph = _load(path) if path is not None else None
         if graph is None:
             graph = self._trace(kind, inputs)
             if path is not None:
@@ -151,40 +172,108 @@ class TracedStep:
             return graph
 
     def _trace(self, kind: str, inputs: tuple) -> torch.jit.ScriptModule:
+        module = (_Voxelize(self.net, self.grid) if kind == "voxels"
+                  else _Step(self.net, self.grid, first=kind == "first"))
+        return _trace_checked(module.eval(), inputs)
+
+
+# What the tracer may bake into a graph as a constant (file -> source lines): shape checks of
+# sizes that never change (a 4x4 matrix, the grid), and two data-dependent values the traced
+# paths do not depend on: `N > 0` (an empty sweep runs the eager step) and `num_voxels` (used
+# only by the training path's scatter). A tracer warning anywhere else means the trace may not
+# generalise: the step then runs eagerly (`_trace_checked`; tests/test_model_traced.py pins
+# this list).
+_BAKED = {
+    "grid.py": {"assert m.ndim == 3 and m.shape[1:] == (4, 4), m.shape"},
+    "egomotion.py": {"if curr_from_prev.shape != (B, 4, 4):", "if (H, W) != grid.shape:"},
+    "vfe.py": {"if counts is not None and N > 0:  # segment_reduce refuses empty input"},
+    "voxelize.py": {
+        "return int(self.coords.shape[0])",
+        "assert C >= 3 and batch_index.shape == (N,), (points.shape, batch_index.shape)",
+    },
+}
+
+
+def _baked_ok(message: warnings.WarningMessage) -> bool:
+    path = Path(message.filename)
+    if path.name == "functional.py" and "torch" in path.parts:  # affine_grid's size checks
+        return True
+    line = linecache.getline(message.filename, message.lineno).strip()
+    return line in _BAKED.get(path.name, ())
+
+
+def _trace_checked(module: nn.Module, inputs, **trace_module) -> torch.jit.ScriptModule:
+    """`torch.jit.trace` (or `trace_module` with `trace_module`'s methods) then freeze; raises
+    when the tracer warns outside `_BAKED`."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", torch.jit.TracerWarning)
+        # `torch.jit.trace` is deprecated in favour of torch.export, whose graphs run through
+        # Python again.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        with torch.autocast("cpu", enabled=False):
+            if trace_module:
+                traced = torch.jit.trace_module(module, trace_module["methods"],
+                                                check_trace=False)
+            else:
+                traced = torch.jit.trace(module, inputs, check_trace=False)
+        frozen = torch.jit.freeze(traced.eval(), optimize_numerics=False,
+                                  preserved_attrs=trace_module.get("preserved", None))
+    unknown = [w for w in seen if issubclass(w.category, torch.jit.TracerWarning)
+               and not _baked_ok(w)]
+    if unknown:
+        w = unknown[0]
+        raise RuntimeError(f"the tracer would bake {Path(w.filename).name}:{w.lineno} into the "
+                           f"graph: {w.message}")
+    return frozen
+
+
+def _load(path: Path) -> torch.jit.ScriptModule | None:
+    """A cached graph whose bytes match the digest they were saved with, else None (missing,
+    unreadable, damaged or foreign: traced again)."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    digest, body = data[:32], data[32:]
+    if len(data) <= 32 or hashlib.sha256(body).digest() != digest:
+        return None
+    try:
         with warnings.catch_warnings():
-            # Shape checks (Python booleans of sizes that never change: the grid's, a 4x4
-            # matrix's) are traced as the constants they are; `torch.jit.trace` is deprecated
-            # in favour of torch.export, whose graphs run through Python again.
-            warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)
-            module = (_Voxelize(self.net, self.grid) if kind == "voxels"
-                      else _Step(self.net, self.grid, first=kind == "first"))
-            traced = torch.jit.trace(module.eval(), inputs, check_trace=False)
-            return torch.jit.freeze(traced.eval(), optimize_numerics=False)
+            warnings.simplefilter("ignore", DeprecationWarning)  # see `_trace_checked`
+            return torch.jit.load(io.BytesIO(body))
+    except Exception:
+        return None
 
 
 @functools.lru_cache(maxsize=1)
-def code_digest() -> str:
-    """sha256 of the source the graphs are traced from: `workbench/model/*.py` and
-    `workbench/grid.py`."""
+def code_digest() -> str | None:
+    """sha256 of the source the graphs are traced from (`workbench/model/*.py`,
+    `workbench/grid.py`); None where it cannot be read (then nothing is cached on disk)."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for path in sorted((root / "model").glob("*.py")) + [root / "grid.py"]:
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
+    try:
+        for path in sorted((root / "model").glob("*.py")) + [root / "grid.py"]:
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    except OSError:
+        return None
     return h.hexdigest()
 
 
 def _save(graph: torch.jit.ScriptModule, path: Path) -> None:
-    """Atomically, or not at all (a read-only cache costs a trace per process, nothing else)."""
+    """The archive's bytes after their sha256, atomically, or not at all (a read-only cache
+    costs a trace per process, nothing else)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # see `TracedStep._trace`
-            torch.jit.save(graph, str(tmp))
+            warnings.simplefilter("ignore", DeprecationWarning)  # see `_trace_checked`
+            torch.jit.save(graph, buf)
+        body = buf.getvalue()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_bytes(hashlib.sha256(body).digest() + body)
         tmp.replace(path)  # concurrent workers each write their own temp, one wins
-    except (OSError, RuntimeError):  # torch.jit.save reports a failed write as RuntimeError
+    except (OSError, RuntimeError):
         try:
             tmp.unlink(missing_ok=True)
         except OSError:
@@ -245,24 +334,23 @@ def export_torchscript(model: nn.Module, path: str | Path, *, grid: GridConfig |
     n = 512
     points = torch.cat([lo + (hi - lo) * torch.rand(n, 3, generator=g),
                         torch.rand(n, model.config.num_point_features - 3, generator=g)], 1)
-    state = model.config.state_grid(grid)
-    with torch.inference_mode(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # see `TracedStep._trace`
-        warnings.simplefilter("ignore", DeprecationWarning)
+    empty = torch.zeros(0)
+    with torch.inference_mode():
         fields = _Voxelize(net, grid)(points)
-        hidden = torch.zeros(1, model.config.hidden_channels, state.H, state.W)
-        empty = torch.zeros(0)
-        traced = torch.jit.trace_module(_Exported(net, grid).eval(), {
-            "forward": (points,), "first": (*fields, empty, empty),
-            "next": (*fields, hidden, torch.eye(4, dtype=torch.float64)[None])}, check_trace=False)
-        frozen = torch.jit.freeze(traced.eval(), preserved_attrs=["first", "next"],
-                                  optimize_numerics=False)
+        # `next` is traced with the state `first` returns (channels-last), as the stream's is.
+        hidden = _Step(net, grid, first=True)(*fields, empty, empty)[0]
+        eye = torch.eye(4, dtype=torch.float64)[None]
+        frozen = _trace_checked(_Exported(net, grid).eval(), None, methods={
+            "forward": (points,), "first": (*fields, empty, empty), "next": (*fields, hidden, eye)},
+            preserved=["first", "next"])
         extra = {"model_config.json": json.dumps(model.config.to_dict(), sort_keys=True),
                  "grid.json": json.dumps(grid.__dict__, sort_keys=True),
                  "metadata.json": json.dumps(metadata or {}, sort_keys=True)}
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            torch.jit.save(frozen, str(tmp), _extra_files=extra)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # see `_trace_checked`
+                torch.jit.save(frozen, str(tmp), _extra_files=extra)
             tmp.replace(path)
         finally:
             tmp.unlink(missing_ok=True)
