@@ -307,3 +307,20 @@ def test_what_the_tracer_may_bake_in_is_the_listed_shape_checks():
     assert {name for name, _ in seen} == set(traced._BAKED) | {"functional.py"}
     bad = warnings.WarningMessage("x", torch.jit.TracerWarning, traced.__file__, 1)
     assert not traced._baked_ok(bad)
+
+
+def test_a_warning_raised_while_tracing_is_passed_on():
+    """The tracer's warnings are caught while a graph is traced; any other warning of that
+    moment (annotate's reader and writer run meanwhile) still reaches the user."""
+    import unittest.mock as mock
+
+    model, seq = small_model(), _sequence(2)
+    step = traced._Step.forward
+
+    def noisy(self, *a):
+        warnings.warn("a pose could not be registered", UserWarning)
+        return step(self, *a)
+
+    with mock.patch.object(traced._Step, "forward", noisy):
+        with pytest.warns(UserWarning, match="could not be registered"):
+            MotionStream(model).step(*seq[0])

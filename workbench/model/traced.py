@@ -218,6 +218,9 @@ def _trace_checked(module: nn.Module, inputs, **trace_module) -> torch.jit.Scrip
                 traced = torch.jit.trace(module, inputs, check_trace=False)
         frozen = torch.jit.freeze(traced.eval(), optimize_numerics=False,
                                   preserved_attrs=trace_module.get("preserved", None))
+    for w in seen:  # another thread's warning, caught while the filter was ours: passed on
+        if not issubclass(w.category, torch.jit.TracerWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     unknown = [w for w in seen if issubclass(w.category, torch.jit.TracerWarning)
                and not _baked_ok(w)]
     if unknown:
