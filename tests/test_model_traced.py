@@ -324,3 +324,19 @@ def test_a_warning_raised_while_tracing_is_passed_on():
     with mock.patch.object(traced._Step, "forward", noisy):
         with pytest.warns(UserWarning, match="could not be registered"):
             MotionStream(model).step(*seq[0])
+
+
+def test_annotate_writes_the_same_bytes_with_the_graphs_as_eagerly(tmp_path, monkeypatch):
+    """End to end: the demo log annotated (hybrid, the fast network) with the traced step and
+    with the eager one gives byte-identical files."""
+    import workbench.model.stream as stream_module
+    from workbench.annotate import AnnotateConfig, annotate_log
+
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(tmp_path / "cache"))
+    demo, config = ROOT / "examples" / "demo.mcap", AnnotateConfig(end_s=2.5)
+    annotate_log(demo, tmp_path / "graphs.mcap", config=config, weights="fast")
+    assert len(list((tmp_path / "cache" / "torchscript").glob("*.pt"))) == 3  # the graphs ran
+    monkeypatch.setattr(stream_module, "TracedStep", lambda *a, **k: None)
+    summary = annotate_log(demo, tmp_path / "eager.mcap", config=config, weights="fast")
+    assert summary.sweeps >= 15
+    assert (tmp_path / "graphs.mcap").read_bytes() == (tmp_path / "eager.mcap").read_bytes()
