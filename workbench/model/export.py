@@ -132,16 +132,21 @@ def _index_amax_onnx(self, dim: int, index, source, reduce: str, include_self: b
     return op.ScatterND(self, op.Unsqueeze(index, [1]), source, reduction="max")
 
 
-def _example(step: StreamingStep) -> tuple[torch.Tensor, ...]:
-    """Inputs of a small synthetic sweep, to trace the graph with."""
-    grid, config = step.grid, step.net.config
+def example_points(grid: GridConfig, config, n: int = 512) -> torch.Tensor:
+    """(n, C) points of a small synthetic sweep inside `grid`, in `config.point_features`
+    order, to trace graphs with (their sizes are traced as sizes, not kept)."""
     g = torch.Generator().manual_seed(0)
-    n = 512
     lo = torch.tensor([grid.x_min_m, grid.y_min_m, grid.z_min_m])
     hi = torch.tensor([grid.x_max_m, grid.y_max_m, grid.z_max_m])
     xyz = lo + (hi - lo) * torch.rand(n, 3, generator=g)
-    pts = torch.cat([xyz, torch.rand(n, config.num_point_features - 3, generator=g)], 1)
-    inputs = step_inputs(voxelize(pts, torch.zeros(n, dtype=torch.int64), grid, 1), grid)
+    return torch.cat([xyz, torch.rand(n, config.num_point_features - 3, generator=g)], 1)
+
+
+def _example(step: StreamingStep) -> tuple[torch.Tensor, ...]:
+    """Inputs of a small synthetic sweep, to trace the graph with."""
+    grid, config = step.grid, step.net.config
+    pts = example_points(grid, config)
+    inputs = step_inputs(voxelize(pts, torch.zeros(len(pts), dtype=torch.int64), grid, 1), grid)
     state = step.state_grid
     hidden = torch.zeros(1, config.hidden_channels, state.H, state.W)
     return (*inputs, hidden, torch.eye(4, dtype=torch.float64)[None])

@@ -130,21 +130,20 @@ class MotionStream:
         if voxels is None:
             zeros = torch.zeros(pts.shape[0], dtype=torch.int64, device=self.device)
             voxels = model.voxelize(pts, zeros, grid, 1)
+        # RNN: the ego motion that warps the state (none at a sequence's start).
+        cfp = None
+        if self._hidden is not None and variant is Variant.RNN:
+            cfp = self._curr_from(self._last_pose, pose)
         if self._onnx is not None:
-            cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
             self._hidden, out = self._onnx.step(voxels, self._hidden, cfp)
             return out
         if traced is not None and voxels.num_voxels > 0:
-            cfp = None if self._hidden is None else self._curr_from(self._last_pose, pose)
             out = traced.step(voxels, self._hidden, cfp)
             if out is not None:
                 self._hidden = out[0]
                 return AMDNetOutput(out[1], out[2])
         x = model.encode(voxels, 1, grid)  # (1, C, H, W)
         if variant.is_recurrent:
-            cfp = None
-            if self._hidden is not None and variant is Variant.RNN:
-                cfp = self._curr_from(self._last_pose, pose)
             self._hidden = model.cell_step(x, self._hidden, cfp, grid)
             return model.decode(self._hidden)
         # CONV3D: warp the cached maps of earlier sweeps into this frame.

@@ -202,22 +202,23 @@ def _baked_ok(message: warnings.WarningMessage) -> bool:
     return line in _BAKED.get(path.name, ())
 
 
-def _trace_checked(module: nn.Module, inputs, **trace_module) -> torch.jit.ScriptModule:
-    """`torch.jit.trace` (or `trace_module` with `trace_module`'s methods) then freeze; raises
-    when the tracer warns outside `_BAKED`."""
+def _trace_checked(module: nn.Module, inputs: tuple | None = None, *,
+                   methods: dict[str, tuple] | None = None,
+                   preserved: list[str] | None = None) -> torch.jit.ScriptModule:
+    """`torch.jit.trace(module, inputs)` (or `trace_module(module, methods)`), then frozen
+    keeping the `preserved` methods; raises when the tracer warns outside `_BAKED`."""
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always", torch.jit.TracerWarning)
         # `torch.jit.trace` is deprecated in favour of torch.export, whose graphs run through
         # Python again.
         warnings.simplefilter("ignore", DeprecationWarning)
         with torch.autocast("cpu", enabled=False):
-            if trace_module:
-                traced = torch.jit.trace_module(module, trace_module["methods"],
-                                                check_trace=False)
+            if methods is not None:
+                traced = torch.jit.trace_module(module, methods, check_trace=False)
             else:
                 traced = torch.jit.trace(module, inputs, check_trace=False)
         frozen = torch.jit.freeze(traced.eval(), optimize_numerics=False,
-                                  preserved_attrs=trace_module.get("preserved", None))
+                                  preserved_attrs=preserved)
     for w in seen:  # another thread's warning, caught while the filter was ours: passed on
         if not issubclass(w.category, torch.jit.TracerWarning):
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
@@ -319,6 +320,7 @@ def export_torchscript(model: nn.Module, path: str | Path, *, grid: GridConfig |
 
     from workbench.errors import ConfigError, OutputExistsError
     from workbench.model.config import Variant
+    from workbench.model.export import example_points
     from workbench.model.inference import optimize_for_inference
 
     path = Path(path)
@@ -330,20 +332,14 @@ def export_torchscript(model: nn.Module, path: str | Path, *, grid: GridConfig |
     grid = grid if grid is not None else model.config.grid
     model.config.check_grid(grid)
     net = optimize_for_inference(model)
-    # A synthetic sweep to trace with: the sizes are traced as sizes, not kept.
-    g = torch.Generator().manual_seed(0)
-    lo = torch.tensor([grid.x_min_m, grid.y_min_m, grid.z_min_m])
-    hi = torch.tensor([grid.x_max_m, grid.y_max_m, grid.z_max_m])
-    n = 512
-    points = torch.cat([lo + (hi - lo) * torch.rand(n, 3, generator=g),
-                        torch.rand(n, model.config.num_point_features - 3, generator=g)], 1)
+    points = example_points(grid, model.config)
     empty = torch.zeros(0)
     with torch.inference_mode():
         fields = _Voxelize(net, grid)(points)
         # `next` is traced with the state `first` returns (channels-last), as the stream's is.
         hidden = _Step(net, grid, first=True)(*fields, empty, empty)[0]
         eye = torch.eye(4, dtype=torch.float64)[None]
-        frozen = _trace_checked(_Exported(net, grid).eval(), None, methods={
+        frozen = _trace_checked(_Exported(net, grid).eval(), methods={
             "forward": (points,), "first": (*fields, empty, empty), "next": (*fields, hidden, eye)},
             preserved=["first", "next"])
         extra = {"model_config.json": json.dumps(model.config.to_dict(), sort_keys=True),
